@@ -1,0 +1,451 @@
+"""Flax Linen building blocks shared by the learners.
+
+Everything here is randomly initialised. The paper's ResNet-10 (as in HIL-SERL) starts from
+ImageNet weights, but the MJX trainer runs on machines that cannot reach the internet, so no
+pretrained weights are fetched; the backbone is trained from scratch together with the agent.
+
+Observations are dict pytrees. State mode: ``{'state': float32[N, obs_dim]}``. Pixel mode:
+``{'proprio': float32[N, 18], 'wrist': uint8[N, H, W, 3], 'side': uint8[N, H, W, 3]}``.
+:class:`ObsEncoder` picks the right path from the keys present, so one agent code path serves both.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+
+ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "gelu": nn.gelu,
+    "relu": nn.relu,
+    "tanh": nn.tanh,
+    "swish": nn.swish,
+    "elu": nn.elu,
+}
+
+
+def default_init(scale: float = 1.0) -> nn.initializers.Initializer:
+    """Glorot-uniform style init (as in FQL); ``scale`` shrinks output layers if wanted."""
+    return nn.initializers.variance_scaling(scale, "fan_avg", "uniform")
+
+
+def get_activation(name: str) -> Callable[[jax.Array], jax.Array]:
+    """Activation by name; raises ``ValueError`` listing the valid names."""
+    if name not in ACTIVATIONS:
+        raise ValueError(f"unknown activation {name!r}; valid: {sorted(ACTIVATIONS)}")
+    return ACTIVATIONS[name]
+
+
+class MLP(nn.Module):
+    """Dense -> [LayerNorm] -> activation per hidden layer, then an optional linear output.
+
+    LayerNorm sits before the activation (HIL-SERL / RLPD order): it keeps critic
+    pre-activations bounded, which is what stabilises high update-to-data Q-learning.
+
+    Input ``[..., in_dim]`` -> ``[..., out_dim]`` (or ``[..., hidden_dims[-1]]`` if no output).
+    """
+
+    hidden_dims: Sequence[int]
+    out_dim: int | None = None
+    activation: str = "gelu"
+    layer_norm: bool = False
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        act = get_activation(self.activation)
+        for width in self.hidden_dims:
+            x = nn.Dense(width, kernel_init=default_init())(x)
+            if self.layer_norm:
+                x = nn.LayerNorm()(x)
+            x = act(x)
+        if self.out_dim is not None:
+            x = nn.Dense(self.out_dim, kernel_init=default_init())(x)
+        return x
+
+
+def ensemblize(module_cls: type[nn.Module], num: int, in_axes: Any = None) -> type[nn.Module]:
+    """Return a module class whose instances hold ``num`` independent copies of ``module_cls``.
+
+    Parameters get a leading ``[num, ...]`` axis (``variable_axes={'params': 0}``) and each copy
+    is initialised from its own RNG (``split_rngs={'params': True}``); inputs are broadcast
+    (``in_axes=None``) unless told otherwise, outputs are stacked on axis 0.
+    """
+    return nn.vmap(
+        module_cls,
+        variable_axes={"params": 0},
+        split_rngs={"params": True},
+        in_axes=in_axes,
+        out_axes=0,
+        axis_size=num,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Pixel encoder
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class EncoderConfig:
+    """Observation encoder settings (only the pixel path has parameters)."""
+
+    image_keys: tuple[str, ...] = ("wrist", "side")  # uint8 camera keys; any present => pixels
+    proprio_key: str = "proprio"  # float vector fused with the image embeddings (x_t in R^18)
+    state_key: str = "state"  # low-dimensional privileged observation used in state mode
+    stem_width: int = 64  # channels of the 7x7/2 stem convolution (ResNet convention)
+    stage_widths: tuple[int, ...] = (64, 128, 256, 512)  # ResNet-10: one basic block per stage
+    norm_groups: int = 4  # GroupNorm groups: no batch statistics, so updates stay pure functions
+    spatial_features: int = 8  # learned spatial kernels per channel (HIL-SERL uses 8)
+    bottleneck_dim: int = 256  # Dense + LayerNorm + tanh after the spatial embedding, per camera
+    fusion_dims: tuple[int, ...] = (256,)  # MLP fusing camera embeddings with proprioception
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first impossible field."""
+        if not self.image_keys:
+            raise ValueError("encoder.image_keys must name at least one camera")
+        if self.stem_width <= 0 or self.stem_width % self.norm_groups:
+            raise ValueError("encoder.stem_width must be positive and divisible by norm_groups")
+        if len(self.stage_widths) == 0 or any(w <= 0 for w in self.stage_widths):
+            raise ValueError("encoder.stage_widths must be a non-empty tuple of positive ints")
+        if any(w % self.norm_groups for w in self.stage_widths):
+            raise ValueError("encoder.stage_widths must all be divisible by norm_groups")
+        if self.norm_groups <= 0:
+            raise ValueError("encoder.norm_groups must be positive")
+        if self.spatial_features <= 0:
+            raise ValueError("encoder.spatial_features must be positive")
+        if self.bottleneck_dim <= 0:
+            raise ValueError("encoder.bottleneck_dim must be positive")
+        if len(self.fusion_dims) == 0 or any(w <= 0 for w in self.fusion_dims):
+            raise ValueError("encoder.fusion_dims must be a non-empty tuple of positive ints")
+
+
+class BasicBlock(nn.Module):
+    """ResNet v1 basic block: two 3x3 convs with GroupNorm and an identity/projection skip."""
+
+    width: int
+    stride: int
+    norm_groups: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        residual = x
+        y = nn.Conv(self.width, (3, 3), (self.stride, self.stride), use_bias=False)(x)
+        y = nn.relu(nn.GroupNorm(num_groups=self.norm_groups)(y))
+        y = nn.Conv(self.width, (3, 3), use_bias=False)(y)
+        # Zero-init the last norm scale so every block starts as identity (Goyal et al.).
+        y = nn.GroupNorm(num_groups=self.norm_groups, scale_init=nn.initializers.zeros)(y)
+        if residual.shape != y.shape:
+            residual = nn.Conv(self.width, (1, 1), (self.stride, self.stride), use_bias=False)(x)
+            residual = nn.GroupNorm(num_groups=self.norm_groups)(residual)
+        return nn.relu(y + residual)
+
+
+class ResNet10(nn.Module):
+    """ResNet-10 backbone: 7x7/2 stem, 3x3/2 max-pool, 4 stages of one basic block.
+
+    ``uint8[N, H, W, 3]`` (or float in [0, 255]) -> ``float32[N, H/32, W/32, stage_widths[-1]]``.
+    """
+
+    stem_width: int = 64
+    stage_widths: Sequence[int] = (64, 128, 256, 512)
+    norm_groups: int = 4
+
+    @nn.compact
+    def __call__(self, images: jax.Array) -> jax.Array:
+        x = images.astype(jnp.float32) / 255.0 - 0.5  # centred; no ImageNet stats without weights
+        x = nn.Conv(self.stem_width, (7, 7), (2, 2), padding=[(3, 3), (3, 3)], use_bias=False)(x)
+        x = nn.relu(nn.GroupNorm(num_groups=self.norm_groups)(x))
+        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding="SAME")
+        for i, width in enumerate(self.stage_widths):
+            x = BasicBlock(width, stride=1 if i == 0 else 2, norm_groups=self.norm_groups)(x)
+        return x
+
+
+class SpatialLearnedEmbeddings(nn.Module):
+    """Per-channel learned spatial pooling (HIL-SERL): keeps *where* features are.
+
+    ``[N, H, W, C]`` -> ``[N, C * num_features]`` with
+    ``out[n, c, f] = sum_{h, w} x[n, h, w, c] * kernel[h, w, c, f]``.
+    """
+
+    num_features: int = 8
+
+    @nn.compact
+    def __call__(self, features: jax.Array) -> jax.Array:
+        height, width, channels = features.shape[-3:]
+        kernel = self.param(
+            "kernel",
+            nn.initializers.lecun_normal(),
+            (height, width, channels, self.num_features),
+        )
+        out = jnp.einsum("nhwc,hwcf->ncf", features, kernel)
+        return out.reshape(features.shape[0], channels * self.num_features)
+
+
+class PixelEncoder(nn.Module):
+    """Two cameras through one shared ResNet-10, per-camera spatial embedding + bottleneck,
+    then fused with proprioception by a small LayerNorm MLP.
+
+    The backbone is shared (both cameras batched through it at once); the spatial kernels and
+    bottleneck are per camera because they encode view-specific *locations*.
+
+    obs: ``{key: uint8[N, H, W, 3] for key in image_keys, proprio_key: float[N, P]}``
+    -> ``float32[N, fusion_dims[-1]]``.
+    """
+
+    config: EncoderConfig
+
+    @nn.compact
+    def __call__(self, obs: Mapping[str, jax.Array]) -> jax.Array:
+        cfg = self.config
+        keys = [k for k in cfg.image_keys if k in obs]
+        images = jnp.concatenate([obs[k] for k in keys], axis=0)  # [K*N, H, W, 3]
+        backbone = ResNet10(cfg.stem_width, cfg.stage_widths, cfg.norm_groups, name="backbone")
+        feature_maps = jnp.split(backbone(images), len(keys), axis=0)
+        embeddings = []
+        for key, fmap in zip(keys, feature_maps, strict=True):
+            emb = SpatialLearnedEmbeddings(cfg.spatial_features, name=f"spatial_{key}")(fmap)
+            emb = nn.Dense(cfg.bottleneck_dim, kernel_init=default_init(), name=f"proj_{key}")(emb)
+            embeddings.append(jnp.tanh(nn.LayerNorm(name=f"norm_{key}")(emb)))
+        if cfg.proprio_key in obs:
+            embeddings.append(obs[cfg.proprio_key].astype(jnp.float32))
+        fused = jnp.concatenate(embeddings, axis=-1)
+        return MLP(cfg.fusion_dims, activation="gelu", layer_norm=True, name="fusion")(fused)
+
+
+def has_images(obs: Mapping[str, Any], config: EncoderConfig) -> bool:
+    """Whether ``obs`` is a pixel observation (decided from its keys, i.e. statically)."""
+    return any(k in obs for k in config.image_keys)
+
+
+class ObsEncoder(nn.Module):
+    """The ``encode`` step: ``obs['state']`` as-is for state mode, the pixel encoder otherwise.
+
+    ``obs`` dict -> ``float32[N, feature_dim]``.
+    """
+
+    config: EncoderConfig
+
+    @nn.compact
+    def __call__(self, obs: Mapping[str, jax.Array]) -> jax.Array:
+        if has_images(obs, self.config):
+            return PixelEncoder(self.config, name="pixels")(obs)
+        if self.config.state_key not in obs:
+            raise KeyError(
+                f"observation has neither camera keys {self.config.image_keys} nor "
+                f"{self.config.state_key!r}; got {sorted(obs)}"
+            )
+        return obs[self.config.state_key].astype(jnp.float32)
+
+
+# ----------------------------------------------------------------------------------------------
+# Heads used by the agents. Each owns its encoder: actor and critic features are not shared,
+# as in FQL/QC, so no loss leaks into another network through a common trunk.
+# ----------------------------------------------------------------------------------------------
+
+
+class FlowField(nn.Module):
+    """Flow-matching velocity ``v(s, x_t, t)``: obs, ``x [N, D]``, ``t [N, 1]`` -> ``[N, D]``."""
+
+    action_dim: int
+    hidden_dims: Sequence[int]
+    activation: str = "gelu"
+    layer_norm: bool = False
+    encoder: EncoderConfig = dataclasses.field(default_factory=EncoderConfig)
+
+    def setup(self) -> None:
+        self.obs_encoder = ObsEncoder(self.encoder)
+        self.mlp = MLP(self.hidden_dims, self.action_dim, self.activation, self.layer_norm)
+
+    def encode(self, obs: Mapping[str, jax.Array]) -> jax.Array:
+        """Observation features, computed once per Euler integration rather than per step."""
+        return self.obs_encoder(obs)
+
+    def velocity(self, features: jax.Array, x: jax.Array, t: jax.Array) -> jax.Array:
+        return self.mlp(jnp.concatenate([features, x, t], axis=-1))
+
+    def __call__(self, obs: Mapping[str, jax.Array], x: jax.Array, t: jax.Array) -> jax.Array:
+        return self.velocity(self.encode(obs), x, t)
+
+
+class OneStepPolicy(nn.Module):
+    """Distilled one-step student ``mu(s, z)``: obs, ``z [N, D]`` -> unclipped ``[N, D]``."""
+
+    action_dim: int
+    hidden_dims: Sequence[int]
+    activation: str = "gelu"
+    layer_norm: bool = False
+    encoder: EncoderConfig = dataclasses.field(default_factory=EncoderConfig)
+
+    @nn.compact
+    def __call__(self, obs: Mapping[str, jax.Array], z: jax.Array) -> jax.Array:
+        features = ObsEncoder(self.encoder, name="obs_encoder")(obs)
+        mlp = MLP(self.hidden_dims, self.action_dim, self.activation, self.layer_norm)
+        return mlp(jnp.concatenate([features, z], axis=-1))
+
+
+class _QHead(nn.Module):
+    hidden_dims: Sequence[int]
+    activation: str
+    layer_norm: bool
+
+    @nn.compact
+    def __call__(self, inputs: jax.Array) -> jax.Array:
+        return MLP(self.hidden_dims, 1, self.activation, self.layer_norm)(inputs)[..., 0]
+
+
+class Critic(nn.Module):
+    """Ensemble ``Q_i(s, a)``: obs, ``actions [N, D]`` -> ``[num_qs, N]``.
+
+    One encoder feeds all ensemble heads (for pixels, an ensemble of ResNets would double the
+    cost for little gain; HIL-SERL shares it too). Heads are independent via :func:`ensemblize`.
+    """
+
+    hidden_dims: Sequence[int]
+    num_qs: int = 2
+    activation: str = "gelu"
+    layer_norm: bool = True
+    encoder: EncoderConfig = dataclasses.field(default_factory=EncoderConfig)
+
+    @nn.compact
+    def __call__(self, obs: Mapping[str, jax.Array], actions: jax.Array) -> jax.Array:
+        features = ObsEncoder(self.encoder, name="obs_encoder")(obs)
+        heads = ensemblize(_QHead, self.num_qs)(
+            self.hidden_dims, self.activation, self.layer_norm, name="heads"
+        )
+        return heads(jnp.concatenate([features, actions], axis=-1))
+
+
+class GaussianPolicy(nn.Module):
+    """Diagonal Gaussian head: obs -> ``(mean [N, D], log_std [N, D])`` before any squashing.
+
+    ``log_std`` is squashed smoothly into ``[log_std_min, log_std_max]`` (no hard clip, so its
+    gradient never dies).
+    """
+
+    action_dim: int
+    hidden_dims: Sequence[int]
+    activation: str = "tanh"
+    layer_norm: bool = True
+    log_std_min: float = -10.0
+    log_std_max: float = 2.0
+    encoder: EncoderConfig = dataclasses.field(default_factory=EncoderConfig)
+
+    @nn.compact
+    def __call__(self, obs: Mapping[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
+        features = ObsEncoder(self.encoder, name="obs_encoder")(obs)
+        hidden = MLP(self.hidden_dims, None, self.activation, self.layer_norm)(features)
+        mean = nn.Dense(self.action_dim, kernel_init=default_init(), name="mean")(hidden)
+        raw = nn.Dense(self.action_dim, kernel_init=default_init(), name="log_std")(hidden)
+        unit = 0.5 * (jnp.tanh(raw) + 1.0)
+        log_std = self.log_std_min + (self.log_std_max - self.log_std_min) * unit
+        return mean, log_std
+
+
+# ----------------------------------------------------------------------------------------------
+# Augmentation
+# ----------------------------------------------------------------------------------------------
+
+
+def random_crop(key: jax.Array, images: jax.Array, pad: int) -> jax.Array:
+    """DrQ / HIL-SERL shift augmentation: edge-pad by ``pad`` then crop back at a random offset.
+
+    ``images [N, H, W, C]`` (any dtype, kept) -> same shape; one offset per image.
+    """
+    if pad == 0:
+        return images
+    n, height, width, channels = images.shape
+    padded = jnp.pad(images, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+    offsets = jax.random.randint(key, (n, 2), 0, 2 * pad + 1)
+
+    def crop(image: jax.Array, offset: jax.Array) -> jax.Array:
+        return jax.lax.dynamic_slice(image, (offset[0], offset[1], 0), (height, width, channels))
+
+    return jax.vmap(crop)(padded, offsets)
+
+
+def augment_observations(
+    key: jax.Array, obs: Mapping[str, jax.Array], image_keys: Sequence[str], pad: int
+) -> dict[str, jax.Array]:
+    """Random-crop every camera in ``obs`` independently; other entries pass through."""
+    out = dict(obs)
+    present = [k for k in image_keys if k in obs]
+    for name, key_cam in zip(present, jax.random.split(key, max(len(present), 1)), strict=False):
+        out[name] = random_crop(key_cam, obs[name], pad)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Learner utilities shared by the agents
+# ----------------------------------------------------------------------------------------------
+
+
+def make_optimizer(
+    learning_rate: float, grad_clip_norm: float | None
+) -> optax.GradientTransformation:
+    """Adam, optionally behind global-norm clipping (``None`` or ``<= 0`` disables clipping)."""
+    adam = optax.adam(learning_rate)
+    if grad_clip_norm is None or grad_clip_norm <= 0:
+        return adam
+    return optax.chain(optax.clip_by_global_norm(grad_clip_norm), adam)
+
+
+def polyak(target: Any, online: Any, tau: float) -> Any:
+    """``target <- (1 - tau) * target + tau * online`` leaf-wise."""
+    return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+
+
+def masked_mean(values: jax.Array, weights: jax.Array) -> jax.Array:
+    """``sum(values * weights) / max(sum(weights), 1)``: a mean over the kept entries only."""
+    weights = jnp.broadcast_to(weights, values.shape)
+    return jnp.sum(values * weights) / jnp.maximum(jnp.sum(weights), 1.0)
+
+
+def augment_batch(
+    key: jax.Array, batch: Mapping[str, Any], encoder: EncoderConfig, pad: int
+) -> dict[str, Any]:
+    """Random-crop the cameras of ``observations`` and ``next_observations`` (no-op for state)."""
+    batch = dict(batch)
+    if pad <= 0 or not has_images(batch["observations"], encoder):
+        return batch
+    key_obs, key_next = jax.random.split(key)
+    batch["observations"] = augment_observations(
+        key_obs, batch["observations"], encoder.image_keys, pad
+    )
+    if "next_observations" in batch:
+        batch["next_observations"] = augment_observations(
+            key_next, batch["next_observations"], encoder.image_keys, pad
+        )
+    return batch
+
+
+def critic_weight(batch: Mapping[str, Any]) -> jax.Array:
+    """Per-sample weight of the TD loss ``[N]``: the chunk stays in its episode up to its last
+    step (``valid[:, -1]``) and its target is computable (``next_valid``)."""
+    weight = batch["valid"][:, -1]
+    if "next_valid" in batch:
+        weight = weight * batch["next_valid"]
+    return weight
+
+
+def discounted_returns(batch: Mapping[str, Any], discount: float) -> jax.Array:
+    """``sum_k discount^k r_{t+k} valid_k`` ``[N]``, recomputed with the *agent's* discount so a
+    sampler built with another gamma can never silently disagree with ``discount ** h``."""
+    rewards = batch["rewards"] * batch["valid"]
+    powers = discount ** jnp.arange(rewards.shape[-1], dtype=rewards.dtype)
+    return jnp.sum(rewards * powers, axis=-1)
+
+
+def check_positive(name: str, value: float) -> None:
+    if not value > 0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+
+
+def check_dims(name: str, dims: tuple[int, ...]) -> None:
+    if not isinstance(dims, tuple) or any(int(d) <= 0 for d in dims):
+        raise ValueError(f"{name} must be a tuple of positive ints, got {dims!r}")

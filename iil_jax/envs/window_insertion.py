@@ -1,0 +1,471 @@
+"""The window-insertion task as a pure-functional, vmappable environment (MuJoCo Playground style).
+
+One world:  `reset(key, init=None) -> State`,  `step(state, action) -> State`.
+Batches of worlds and auto-reset live in `wrappers.py`.
+
+Control: the policy acts at 10 Hz with a = [dp (3), dr (3), g] in [-1, 1]^7. dp and dr move the
+target pose of the suction face by at most `max_delta_pos` m and `max_delta_rot_deg` deg per axis
+from its *current* pose (so a push can never command more than one step of penetration), g > 0
+engages suction. Between decisions the OSC of `osc.py` runs at 500 Hz for 50 MJX substeps.
+
+Episode end: `terminated` at success (reward 1) or when the panel is dropped (reward 0);
+`truncated` at the horizon (600 steps) or when the world diverged; the two never mix, so a
+learner can bootstrap through timeouts and not through terminal states.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from iil_jax.envs import osc, scene
+from iil_jax.envs.osc import quat_conj, quat_from_rotvec, quat_mul, quat_to_rotvec
+
+ACTION_DIM = 7
+PROPRIO_DIM = 18  # q (7), qdot (7), suction-face position (3), suction state g (1)
+STATE_DIM = PROPRIO_DIM + 12 + 6 + len(scene.BUCK_SURFACES)
+IMAGE_SHAPE = (128, 128, 3)  # wrist and side cameras, uint8 (pixels mode)
+OBS_MODES = ("state", "proprio", "pixels")
+IMPLS = ("jax", "warp")
+BATCH_MODES = ("auto", "vmap", "map")
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """The task. Every default is the paper's (Table 1, Sec. 3.1) unless its comment says why."""
+
+    scene: scene.SceneConfig = dataclasses.field(default_factory=scene.SceneConfig)
+    osc: osc.OSCConfig = dataclasses.field(default_factory=osc.OSCConfig)
+    impl: str = "jax"  # MJX implementation: "jax" (everywhere) or "warp" (NVIDIA GPU, faster)
+    batch_mode: str = "auto"  # how worlds are batched: vmap on GPU, lax.map on CPU (measured:
+    # vmapped MJX on XLA:CPU is ~80x slower than mapping single worlds)
+    obs_mode: str = "state"  # "state": privileged low-dim; "proprio": 18-D only; "pixels"
+    num_envs: int = 4  # worlds stepped in lockstep by the batch wrapper
+    control_dt: float = 0.1  # 10 Hz policy
+    horizon: int = 600  # control steps (60 s)
+    max_delta_pos: float = 0.025  # m per control step, per axis
+    max_delta_rot_deg: float = 5.0  # deg per control step, per axis
+    pos_noise: float = 0.005  # initial panel position offset ~ U[-x, x] per axis (m)
+    rot_noise_deg: float = 5.0  # initial rotation offset ~ U[-x, x] per axis (deg)
+    friction_low: float = 0.4  # per-surface Coulomb friction ~ U[low, high]
+    friction_high: float = 0.8
+    success_pos_tol: float = 0.002  # m, panel centre to seat
+    success_cos: float = 0.95  # |<q_panel, q_seat>|
+    success_speed: float = 0.01  # m/s, panel centre
+    slip_limit: float = 0.005  # m of cup-panel slip beyond which suction is lost
+    slip_limit_rot_deg: float = 5.0  # deg of cup-panel slip beyond which suction is lost
+    capture_radius: float = 0.003  # m: a released cup re-grips only this close to its spot
+    drop_height: float = 0.1  # m below the seat: the panel has fallen (terminal failure)
+    max_qvel: float = 100.0  # rad/s or m/s: beyond this (or non-finite) a world has diverged
+    workspace: float = 0.12  # m: targets are kept within this box around the staging pose
+
+    @property
+    def n_substeps(self) -> int:
+        return int(round(self.control_dt / self.scene.timestep))
+
+    def validate(self) -> None:
+        self.scene.validate()
+        self.osc.validate()
+        choices = {"impl": IMPLS, "batch_mode": BATCH_MODES, "obs_mode": OBS_MODES}
+        for key, allowed in choices.items():
+            if getattr(self, key) not in allowed:
+                raise ValueError(f"env.{key}={getattr(self, key)!r}; allowed: {', '.join(allowed)}")
+        if self.obs_mode == "pixels":
+            raise ValueError(
+                "env.obs_mode='pixels': camera rendering is not implemented yet; use 'state' or "
+                "'proprio' (the observation structure reserves wrist/side 128x128x3 uint8 images)"
+            )
+        positive = ("num_envs", "control_dt", "horizon", "max_delta_pos", "max_delta_rot_deg",
+                    "success_pos_tol", "success_speed", "slip_limit", "slip_limit_rot_deg",
+                    "capture_radius", "drop_height", "max_qvel", "workspace")
+        for key in positive:
+            if not getattr(self, key) > 0:
+                raise ValueError(f"env.{key} must be > 0, got {getattr(self, key)!r}")
+        for key in ("pos_noise", "rot_noise_deg"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"env.{key} must be >= 0, got {getattr(self, key)!r}")
+        if not 0 <= self.friction_low <= self.friction_high:
+            raise ValueError("env.friction_low/friction_high: need 0 <= low <= high")
+        if not 0 < self.success_cos <= 1:
+            raise ValueError(f"env.success_cos must be in (0, 1], got {self.success_cos!r}")
+        ratio = self.control_dt / self.scene.timestep
+        if abs(ratio - round(ratio)) > 1e-6:
+            raise ValueError("env.control_dt must be a whole multiple of env.scene.timestep")
+
+
+@struct.dataclass
+class InitialCondition:
+    """A pinned start: offsets of the panel from the staging pose, and buck friction.
+
+    pos_offset: (3,) m, world frame; rot_offset_deg: (3,) rotation vector in degrees, world frame,
+    about the panel centre (x = insertion axis: roll; z: yaw); friction: (5,) per buck surface, in
+    the order of `scene.BUCK_SURFACES`.
+    """
+
+    pos_offset: jax.Array
+    rot_offset_deg: jax.Array
+    friction: jax.Array
+
+    @classmethod
+    def make(cls, pos_offset=(0.0, 0.0, 0.0), rot_offset_deg=(0.0, 0.0, 0.0), friction=0.6):
+        fr = np.broadcast_to(np.asarray(friction, np.float32), (len(scene.BUCK_SURFACES),))
+        return cls(
+            pos_offset=jnp.asarray(pos_offset, jnp.float32),
+            rot_offset_deg=jnp.asarray(rot_offset_deg, jnp.float32),
+            friction=jnp.asarray(fr),
+        )
+
+
+@struct.dataclass
+class State:
+    """One world. `done` = terminated or truncated; `info` carries what `step` needs next."""
+
+    data: mjx.Data
+    obs: dict[str, jax.Array]
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict[str, jax.Array]
+    info: dict[str, Any]
+
+
+class WindowInsertionEnv:
+    """Pure-functional window insertion. Construct once (host work); `reset`/`step` are jittable."""
+
+    def __init__(self, cfg: EnvConfig | None = None):
+        cfg = cfg or EnvConfig()
+        cfg.validate()
+        self.cfg = cfg
+        self.mj_model, self.info = scene.build(cfg.scene)
+        # The OSC and observations always use the JAX implementation's smooth functions (exact,
+        # fresh kinematics for either backend); `step_model` is what advances the physics.
+        self.smooth_model = mjx.put_model(self.mj_model, impl="jax")
+        self._template = mjx.make_data(self.smooth_model)
+        if cfg.impl == "jax":
+            self.step_model = self.smooth_model
+        else:
+            self.step_model = mjx.put_model(self.mj_model, impl=cfg.impl)
+        self._step_template = mjx.make_data(self.step_model)
+        self._base_friction = jnp.asarray(self.mj_model.geom_friction)
+        self._gravity = float(-self.mj_model.opt.gravity[2])
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def action_size(self) -> int:
+        return ACTION_DIM
+
+    def observation_spec(self) -> dict[str, tuple[tuple[int, ...], Any]]:
+        """Shapes and dtypes of `State.obs` for this obs_mode."""
+        spec = {"proprio": ((PROPRIO_DIM,), jnp.float32)}
+        if self.cfg.obs_mode == "state":
+            spec["state"] = ((STATE_DIM,), jnp.float32)
+        if self.cfg.obs_mode == "pixels":
+            spec["wrist"] = (IMAGE_SHAPE, jnp.uint8)
+            spec["side"] = (IMAGE_SHAPE, jnp.uint8)
+        return spec
+
+    # ------------------------------------------------------------------ reset
+    def sample_initial_condition(self, key: jax.Array) -> InitialCondition:
+        """Draws the paper's randomisation: +-5 mm, +-5 deg, mu ~ U[0.4, 0.8] per surface."""
+        c = self.cfg
+        k_pos, k_rot, k_mu = jax.random.split(key, 3)
+        n = len(scene.BUCK_SURFACES)
+        return InitialCondition(
+            pos_offset=jax.random.uniform(k_pos, (3,), minval=-c.pos_noise, maxval=c.pos_noise),
+            rot_offset_deg=jax.random.uniform(
+                k_rot, (3,), minval=-c.rot_noise_deg, maxval=c.rot_noise_deg
+            ),
+            friction=jax.random.uniform(k_mu, (n,), minval=c.friction_low, maxval=c.friction_high),
+        )
+
+    def _panel_start(self, init: InitialCondition) -> tuple[jax.Array, jax.Array]:
+        rot = quat_from_rotvec(jnp.deg2rad(init.rot_offset_deg))
+        pos = jnp.asarray(self.info.staging_pos) + init.pos_offset
+        quat = quat_mul(rot, jnp.asarray(self.info.seat_quat))
+        return pos, quat
+
+    def _solve_ik(self, tcp_pos: jax.Array, tcp_quat: jax.Array, iters: int = 12) -> jax.Array:
+        """Damped least-squares IK from the staging configuration (small offsets: ~5 iterations
+        reach 1e-9 m; 12 leave margin)."""
+        info = self.info
+
+        def body(q, _):
+            qpos = self._template.qpos.at[info.arm_qpos_adr].set(q)
+            dyn = osc.arm_dynamics(self.smooth_model, self._template, info, qpos, self._template.qvel)
+            err = jnp.concatenate(
+                [tcp_pos - dyn.tcp_pos, osc.orientation_error(tcp_quat, dyn.tcp_quat)]
+            )
+            jac = dyn.jac
+            dq = jac.T @ jnp.linalg.solve(jac @ jac.T + 1e-8 * jnp.eye(6), err)
+            return q + dq, None
+
+        q, _ = jax.lax.scan(body, jnp.asarray(info.q_staging, jnp.float32), None, length=iters)
+        return q
+
+    def reset(self, key: jax.Array, init: InitialCondition | None = None) -> State:
+        """Starts an episode at `init`, or at a random initial condition drawn from `key`."""
+        key_init, key_next = jax.random.split(key)
+        if init is None:
+            init = self.sample_initial_condition(key_init)
+        info = self.info
+        panel_pos, panel_quat = self._panel_start(init)
+        rot = osc.quat_to_mat(panel_quat)
+        tcp_pos = panel_pos - rot[:, 2] * info.grasp_offset
+        q_arm = self._solve_ik(tcp_pos, panel_quat)
+        qpos = self._template.qpos.at[info.arm_qpos_adr].set(q_arm)
+        pa = info.panel_qpos_adr
+        qpos = qpos.at[pa : pa + 3].set(panel_pos).at[pa + 3 : pa + 7].set(panel_quat)
+        m = self._world_model(init.friction)
+        data = self._step_template.replace(qpos=qpos)
+        data = mjx.forward(m, data)
+        attached = jnp.array(True)
+        dyn = osc.arm_dynamics(self.smooth_model, self._template, info, data.qpos, data.qvel)
+        state_info = {
+            "step": jnp.zeros((), jnp.int32),
+            "attached": attached,
+            "friction": init.friction,
+            "init": init,
+            "rng": key_next,
+            "terminated": jnp.zeros(()),
+            "truncated": jnp.zeros(()),
+            "diverged": jnp.zeros(()),
+            "success": jnp.zeros(()),
+        }
+        summary = self._summarise(data, dyn, attached)
+        zero = jnp.zeros(())
+        return State(
+            data=data,
+            obs=self._observe(summary, data, dyn),
+            reward=zero,
+            done=zero,
+            metrics=self._metrics(summary, zero),
+            info=state_info,
+        )
+
+    # ------------------------------------------------------------------ step
+    def _world_model(self, friction: jax.Array) -> mjx.Model:
+        """The stepping model with this world's buck friction (vmapped model field)."""
+        geom_friction = self._base_friction.at[self.info.buck_geoms, 0].set(friction)
+        return self.step_model.replace(geom_friction=geom_friction)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One 10 Hz control step: target update, suction logic, 50 OSC+physics substeps."""
+        c, info = self.cfg, self.info
+        action = jnp.clip(jnp.nan_to_num(action), -1.0, 1.0)
+        data = state.data
+        dyn = osc.arm_dynamics(self.smooth_model, self._template, info, data.qpos, data.qvel)
+
+        # target pose from the *current* pose, kept inside the workspace box
+        centre = jnp.asarray(info.staging_pos - info.insertion_axis * info.grasp_offset)
+        lo = centre - c.workspace
+        hi = centre + c.workspace
+        target_pos = jnp.clip(dyn.tcp_pos + c.max_delta_pos * action[:3], lo, hi)
+        target_quat = quat_mul(
+            quat_from_rotvec(jnp.deg2rad(c.max_delta_rot_deg) * action[3:6]), dyn.tcp_quat
+        )
+
+        # suction: held while commanded and not torn off; a released cup re-grips only at its spot
+        slip_pos, slip_rot = self._slip(data, dyn)
+        within = (slip_pos < c.slip_limit) & (slip_rot < jnp.deg2rad(c.slip_limit_rot_deg))
+        attached = (action[6] > 0) & within & (state.info["attached"] | (slip_pos < c.capture_radius))
+        data = data.replace(eq_active=data.eq_active.at[info.suction_eq].set(attached))
+
+        m = self._world_model(state.info["friction"])
+        q_nom = jnp.asarray(info.q_staging)
+        payload = attached.astype(jnp.float32)
+
+        def substep(d, _):
+            dy = osc.arm_dynamics(self.smooth_model, self._template, info, d.qpos, d.qvel)
+            qa, va = d.qpos[info.arm_qpos_adr], d.qvel[info.arm_dof_adr]
+            tau = osc.osc_torque(
+                dy, qa, va, target_pos, target_quat, q_nom, payload, c.osc, info, self._gravity
+            )
+            ctrl = jnp.zeros_like(d.ctrl).at[: ACTION_DIM].set(tau)
+            return mjx.step(m, d.replace(ctrl=ctrl)), None
+
+        new_data, _ = jax.lax.scan(substep, data, None, length=c.n_substeps)
+
+        finite = jnp.all(jnp.isfinite(new_data.qpos)) & jnp.all(jnp.isfinite(new_data.qvel))
+        diverged = ~finite | (jnp.max(jnp.abs(jnp.nan_to_num(new_data.qvel))) > c.max_qvel)
+        # a diverged world keeps its last finite state (then the batch wrapper resets it), so no
+        # NaN ever reaches an observation, a reward or the replay buffer
+        new_data = jax.tree.map(lambda a, b: jnp.where(diverged, a, b), data, new_data)
+        new_dyn = osc.arm_dynamics(
+            self.smooth_model, self._template, info, new_data.qpos, new_data.qvel
+        )
+        summary = self._summarise(new_data, new_dyn, attached)
+        success = summary["success"] & ~diverged
+        dropped = summary["dropped"] & ~diverged
+        terminated = success | dropped
+        step_count = state.info["step"] + 1
+        truncated = ~terminated & ((step_count >= c.horizon) | diverged)
+        reward = success.astype(jnp.float32)
+        f32 = lambda x: x.astype(jnp.float32)
+        new_info = {
+            **state.info,
+            "step": step_count,
+            "attached": attached,
+            "terminated": f32(terminated),
+            "truncated": f32(truncated),
+            "diverged": f32(diverged),
+            "success": f32(success),
+        }
+        obs = self._observe(summary, new_data, new_dyn)
+        obs = jax.tree.map(lambda a, b: jnp.where(diverged, a, b), state.obs, obs)
+        return State(
+            data=new_data,
+            obs=obs,
+            reward=reward,
+            done=f32(terminated | truncated),
+            metrics=self._metrics(summary, f32(diverged)),
+            info=new_info,
+        )
+
+    # ------------------------------------------------------------------ observation & task state
+    def _slip(self, data: mjx.Data, dyn: osc.ArmDynamics) -> tuple[jax.Array, jax.Array]:
+        """Displacement (m) and rotation (rad) of the panel from its spot on the cup."""
+        info = self.info
+        pa = info.panel_qpos_adr
+        rot = osc.quat_to_mat(dyn.tcp_quat)
+        expected = dyn.tcp_pos + rot[:, 2] * info.grasp_offset
+        slip_pos = jnp.linalg.norm(data.qpos[pa : pa + 3] - expected)
+        rel = quat_mul(data.qpos[pa + 3 : pa + 7], quat_conj(dyn.tcp_quat))
+        slip_rot = jnp.linalg.norm(quat_to_rotvec(rel))
+        return slip_pos, slip_rot
+
+    def _summarise(self, data: mjx.Data, dyn: osc.ArmDynamics, attached: jax.Array) -> dict:
+        """Task quantities shared by observation, reward and metrics."""
+        c, info = self.cfg, self.info
+        pa, va = info.panel_qpos_adr, info.panel_dof_adr
+        pos = data.qpos[pa : pa + 3]
+        quat = data.qpos[pa + 3 : pa + 7]
+        quat = quat / jnp.linalg.norm(quat)
+        seat_pos, seat_quat = jnp.asarray(info.seat_pos), jnp.asarray(info.seat_quat)
+        axis = jnp.asarray(info.insertion_axis)
+        pos_err = pos - seat_pos
+        axial = jnp.dot(pos_err, axis)
+        lateral = jnp.linalg.norm(pos_err - axial * axis)
+        rot_err = quat_to_rotvec(quat_mul(quat, quat_conj(seat_quat)))
+        cos_sim = jnp.abs(jnp.dot(quat, seat_quat))
+        # free joint: linear velocity in world frame, angular velocity in the body frame
+        lin_vel = data.qvel[va : va + 3]
+        ang_vel = osc.quat_to_mat(quat) @ data.qvel[va + 3 : va + 6]
+        slip_pos, slip_rot = self._slip(data, dyn)
+        surface_force, penetration = contact_summary(data, info)
+        success = (
+            (jnp.linalg.norm(pos_err) < c.success_pos_tol)
+            & (cos_sim > c.success_cos)
+            & (jnp.linalg.norm(lin_vel) < c.success_speed)
+        )
+        return {
+            "pos_err": pos_err,
+            "rot_err": rot_err,
+            "lin_vel": lin_vel,
+            "ang_vel": ang_vel,
+            "depth": info.panel_half_size[2] * 2 + axial,
+            "lateral": lateral,
+            "angle": jnp.linalg.norm(rot_err),
+            "slip_pos": slip_pos,
+            "slip_rot": slip_rot,
+            "surface_force": surface_force,
+            "penetration": penetration,
+            "attached": attached,
+            "success": success,
+            "dropped": pos[2] < seat_pos[2] - c.drop_height,
+        }
+
+    def _observe(self, s: dict, data: mjx.Data, dyn: osc.ArmDynamics) -> dict[str, jax.Array]:
+        info = self.info
+        proprio = jnp.concatenate(
+            [
+                data.qpos[info.arm_qpos_adr],
+                data.qvel[info.arm_dof_adr],
+                dyn.tcp_pos,
+                s["attached"].astype(jnp.float32)[None],
+            ]
+        )
+        obs = {"proprio": proprio.astype(jnp.float32)}
+        if self.cfg.obs_mode == "state":
+            rot = osc.quat_to_mat(dyn.tcp_quat)
+            slip_vec = data.qpos[info.panel_qpos_adr : info.panel_qpos_adr + 3] - (
+                dyn.tcp_pos + rot[:, 2] * info.grasp_offset
+            )
+            rel = quat_mul(
+                data.qpos[info.panel_qpos_adr + 3 : info.panel_qpos_adr + 7], quat_conj(dyn.tcp_quat)
+            )
+            state = jnp.concatenate(
+                [
+                    proprio,
+                    s["pos_err"] * 100.0,  # cm: errors of a few mm become O(0.1-1)
+                    s["rot_err"] * (180.0 / jnp.pi) / 5.0,  # in units of 5 deg
+                    s["lin_vel"],
+                    s["ang_vel"],
+                    slip_vec * 100.0,
+                    quat_to_rotvec(rel) * (180.0 / jnp.pi) / 5.0,
+                    jnp.log1p(s["surface_force"] / 10.0),  # per buck surface, compressed
+                ]
+            )
+            obs["state"] = state.astype(jnp.float32)
+        return obs
+
+    def _metrics(self, s: dict, diverged: jax.Array) -> dict[str, jax.Array]:
+        return {
+            "env/insertion_depth": s["depth"],
+            "env/lateral_error": s["lateral"],
+            "env/angular_error_deg": jnp.rad2deg(s["angle"]),
+            "env/max_contact_force": jnp.max(s["surface_force"]),
+            "env/max_penetration": s["penetration"],
+            "env/suction_slip": s["slip_pos"],
+            "env/suction_slip_deg": jnp.rad2deg(s["slip_rot"]),
+            "env/suction_on": s["attached"].astype(jnp.float32),
+            "env/success": s["success"].astype(jnp.float32),
+            "env/diverged": diverged,
+        }
+
+
+def contact_summary(data: mjx.Data, info: scene.SceneInfo) -> tuple[jax.Array, jax.Array]:
+    """Normal force (N) on each buck surface, (5,), and the deepest penetration (m, >= 0).
+
+    Every contact in this scene involves the panel. With the pyramidal friction cone a contact's
+    normal force is the sum of its 2 (condim - 1) pyramid-edge forces (mju_decodePyramid).
+    """
+    impl = data._impl
+    if hasattr(impl, "contact"):  # JAX implementation
+        con = impl.contact
+        dist, geom, adr, dim = con.dist, con.geom, con.efc_address, con.dim
+        force = impl.efc_force
+    else:  # Warp implementation: flat per-world contact arrays
+        dist, geom, adr, dim = (
+            impl.contact__dist,
+            impl.contact__geom,
+            impl.contact__efc_address[..., 0],
+            impl.contact__dim,
+        )
+        force = impl.efc__force
+    if dist.shape[0] == 0:
+        return jnp.zeros(len(info.buck_geoms)), jnp.zeros(())
+    active = dist < 0
+    rows = jnp.asarray(adr)[:, None] + jnp.arange(4)[None, :]
+    rows_valid = jnp.arange(4)[None, :] < 2 * (jnp.asarray(dim)[:, None] - 1)
+    normal = jnp.sum(jnp.where(rows_valid, force[jnp.clip(rows, 0, force.shape[0] - 1)], 0.0), 1)
+    normal = jnp.where(active & (jnp.asarray(adr) >= 0), normal, 0.0)
+    surface = (geom[:, :, None] == jnp.asarray(info.buck_geoms)[None, None, :]).any(axis=1)
+    surface_force = jnp.sum(normal[:, None] * surface, axis=0)
+    penetration = jnp.maximum(0.0, -jnp.min(jnp.where(active, dist, 0.0)))
+    return surface_force, penetration
+
+
+def make_mj_data(env: WindowInsertionEnv, state: State) -> mujoco.MjData:
+    """A MuJoCo C copy of one world (for viewers, rendering and reference checks)."""
+    d = mujoco.MjData(env.mj_model)
+    d.qpos[:] = np.asarray(state.data.qpos)
+    d.qvel[:] = np.asarray(state.data.qvel)
+    d.eq_active[:] = np.asarray(state.data.eq_active)
+    mujoco.mj_forward(env.mj_model, d)
+    return d
