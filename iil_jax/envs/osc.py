@@ -132,10 +132,35 @@ def dense_mass(m: mjx.Model, qm: jax.Array) -> jax.Array:
     return lower + jnp.tril(lower, -1).T
 
 
+def arm_terms(m: mjx.Model, d: mjx.Data, info: SceneInfo) -> ArmDynamics:
+    """Arm quantities from a JAX-impl data whose position and velocity stages are current
+    (kinematics, com_pos, crb, com_vel, rne have run for its qpos/qvel)."""
+    dof = info.arm_dof_adr
+    tcp_pos = d.site_xpos[info.tcp_site]
+    tcp_rot = d.site_xmat[info.tcp_site]
+    panel_com = tcp_pos + tcp_rot[:, 2] * info.grasp_offset
+    # Every arm dof is an ancestor of the gripper, so the body-tree mask of mjx.jac is all ones
+    # on these columns: J_p = cdof_lin + cdof_ang x (p - subtree_com[root]), J_r = cdof_ang.
+    cdof = d.cdof[dof]  # (7, 6) [angular, linear]
+    root = d.subtree_com[m.body_rootid[info.gripper_body]]
+    jac_lin = lambda p: (cdof[:, 3:] + jnp.cross(cdof[:, :3], p - root)).T  # (3, 7)
+    jac = jnp.concatenate([jac_lin(tcp_pos), cdof[:, :3].T], axis=0)
+    mass = dense_mass(m, d._impl.M)[jnp.ix_(dof, dof)]
+    return ArmDynamics(
+        tcp_pos=tcp_pos,
+        tcp_quat=_mat_to_quat(tcp_rot),
+        tcp_vel=jac @ d.qvel[dof],
+        jac=jac,
+        jac_panel_com=jac_lin(panel_com),
+        mass=mass,
+        bias=d.qfrc_bias[dof],
+    )
+
+
 def arm_dynamics(
     m: mjx.Model, template: mjx.Data, info: SceneInfo, qpos: jax.Array, qvel: jax.Array
 ) -> ArmDynamics:
-    """Kinematics, Jacobians, mass matrix and bias of the arm with MJX's JAX smooth functions.
+    """`arm_terms` at (qpos, qvel), recomputed with MJX's JAX smooth functions.
 
     `m`/`template` are a JAX-impl model and a data of it; only qpos/qvel are taken from the
     simulation, so this works whichever implementation steps the physics.
@@ -146,23 +171,7 @@ def arm_dynamics(
     d = mjx.crb(m, d)
     d = mjx.com_vel(m, d)
     d = mjx.rne(m, d)
-    dof = info.arm_dof_adr
-    tcp_pos = d.site_xpos[info.tcp_site]
-    tcp_rot = d.site_xmat[info.tcp_site]
-    jacp, jacr = mjx.jac(m, d, tcp_pos, info.gripper_body)  # (nv, 3) each
-    jac = jnp.concatenate([jacp.T, jacr.T], axis=0)[:, dof]
-    panel_com = tcp_pos + tcp_rot[:, 2] * info.grasp_offset
-    jac_com, _ = mjx.jac(m, d, panel_com, info.gripper_body)
-    mass = dense_mass(m, d._impl.M)[jnp.ix_(dof, dof)]
-    return ArmDynamics(
-        tcp_pos=tcp_pos,
-        tcp_quat=_mat_to_quat(tcp_rot),
-        tcp_vel=jac @ qvel[dof],
-        jac=jac,
-        jac_panel_com=jac_com.T[:, dof],
-        mass=mass,
-        bias=d.qfrc_bias[dof],
-    )
+    return arm_terms(m, d, info)
 
 
 def _mat_to_quat(r: jax.Array) -> jax.Array:
@@ -171,9 +180,15 @@ def _mat_to_quat(r: jax.Array) -> jax.Array:
     cands = jnp.stack(
         [
             jnp.array([1 + t, r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]),
-            jnp.array([r[2, 1] - r[1, 2], 1 + 2 * r[0, 0] - t, r[0, 1] + r[1, 0], r[0, 2] + r[2, 0]]),
-            jnp.array([r[0, 2] - r[2, 0], r[0, 1] + r[1, 0], 1 + 2 * r[1, 1] - t, r[1, 2] + r[2, 1]]),
-            jnp.array([r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1], 1 + 2 * r[2, 2] - t]),
+            jnp.array(
+                [r[2, 1] - r[1, 2], 1 + 2 * r[0, 0] - t, r[0, 1] + r[1, 0], r[0, 2] + r[2, 0]]
+            ),
+            jnp.array(
+                [r[0, 2] - r[2, 0], r[0, 1] + r[1, 0], 1 + 2 * r[1, 1] - t, r[1, 2] + r[2, 1]]
+            ),
+            jnp.array(
+                [r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1], 1 + 2 * r[2, 2] - t]
+            ),
         ]
     )
     # pick the numerically largest component's formula

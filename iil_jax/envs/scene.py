@@ -34,7 +34,9 @@ OPENING_CENTRE_Z = 0.6
 class SceneConfig:
     """Physical parameters of the workcell. Units: m, kg, s."""
 
-    clearance: float = 0.002  # opening minus panel, in each in-plane direction (total, not per side)
+    clearance: float = (
+        0.002  # opening minus panel, in each in-plane direction (total, not per side)
+    )
     panel_mass: float = 6.0  # a 0.5 m x 0.5 m double-glazed unit with its frame
     panel_thickness: float = 0.06  # also the jamb depth: a seated panel sits flush with the wall
     staging_gap: float = 0.03  # panel's leading face to the buck's front face at the staging pose;
@@ -102,7 +104,10 @@ def _set_buck(spec: mujoco.MjSpec, cfg: SceneConfig) -> None:
         "buck_right": ([0.0, a + wj, 0.0], [half_depth, wj, outer]),
         "buck_head": ([0.0, 0.0, a + wj], [half_depth, a, wj]),
         "buck_sill": ([0.0, 0.0, -(a + wj)], [half_depth, a, wj]),
-        "buck_stop": ([half_depth + STOP_THICKNESS / 2, 0.0, 0.0], [STOP_THICKNESS / 2, outer, outer]),
+        "buck_stop": (
+            [half_depth + STOP_THICKNESS / 2, 0.0, 0.0],
+            [STOP_THICKNESS / 2, outer, outer],
+        ),
     }
     for name, (pos, size) in boxes.items():
         geom = spec.geom(name)
@@ -185,7 +190,9 @@ def build(cfg: SceneConfig | None = None) -> tuple[mujoco.MjModel, SceneInfo]:
         "tcp": name(mujoco.mjtObj.mjOBJ_SITE, "tcp"),
     }
     q_seed = np.array([0.0, 0.26, 0.0, -1.74, 0.0, -0.43, 0.0])  # elbow up, wrist level
-    q_staging = _solve_ik(m, partial, staging_pos - insertion_axis * grasp_offset, seat_quat, q_seed)
+    q_staging = _solve_ik(
+        m, partial, staging_pos - insertion_axis * grasp_offset, seat_quat, q_seed
+    )
     act_lim = m.actuator_ctrlrange[:, 1].copy()
     info = SceneInfo(
         arm_qpos_adr=np.asarray(partial["arm_qpos_adr"]),

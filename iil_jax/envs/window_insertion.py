@@ -68,7 +68,7 @@ class EnvConfig:
 
     @property
     def n_substeps(self) -> int:
-        return int(round(self.control_dt / self.scene.timestep))
+        return round(self.control_dt / self.scene.timestep)
 
     def validate(self) -> None:
         self.scene.validate()
@@ -82,9 +82,21 @@ class EnvConfig:
                 "env.obs_mode='pixels': camera rendering is not implemented yet; use 'state' or "
                 "'proprio' (the observation structure reserves wrist/side 128x128x3 uint8 images)"
             )
-        positive = ("num_envs", "control_dt", "horizon", "max_delta_pos", "max_delta_rot_deg",
-                    "success_pos_tol", "success_speed", "slip_limit", "slip_limit_rot_deg",
-                    "capture_radius", "drop_height", "max_qvel", "workspace")
+        positive = (
+            "num_envs",
+            "control_dt",
+            "horizon",
+            "max_delta_pos",
+            "max_delta_rot_deg",
+            "success_pos_tol",
+            "success_speed",
+            "slip_limit",
+            "slip_limit_rot_deg",
+            "capture_radius",
+            "drop_height",
+            "max_qvel",
+            "workspace",
+        )
         for key in positive:
             if not getattr(self, key) > 0:
                 raise ValueError(f"env.{key} must be > 0, got {getattr(self, key)!r}")
@@ -152,6 +164,8 @@ class WindowInsertionEnv:
         else:
             self.step_model = mjx.put_model(self.mj_model, impl=cfg.impl)
         self._step_template = mjx.make_data(self.step_model)
+        # the JAX-impl substep mirrors mjx.step for the semi-implicit Euler integrator
+        assert self.mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
         self._base_friction = jnp.asarray(self.mj_model.geom_friction)
         self._gravity = float(-self.mj_model.opt.gravity[2])
 
@@ -197,7 +211,9 @@ class WindowInsertionEnv:
 
         def body(q, _):
             qpos = self._template.qpos.at[info.arm_qpos_adr].set(q)
-            dyn = osc.arm_dynamics(self.smooth_model, self._template, info, qpos, self._template.qvel)
+            dyn = osc.arm_dynamics(
+                self.smooth_model, self._template, info, qpos, self._template.qvel
+            )
             err = jnp.concatenate(
                 [tcp_pos - dyn.tcp_pos, osc.orientation_error(tcp_quat, dyn.tcp_quat)]
             )
@@ -254,6 +270,24 @@ class WindowInsertionEnv:
         geom_friction = self._base_friction.at[self.info.buck_geoms, 0].set(friction)
         return self.step_model.replace(geom_friction=geom_friction)
 
+    def _physics_substep(self, m: mjx.Model, d: mjx.Data, control) -> mjx.Data:
+        """One 2 ms step with torques `control(arm_dynamics, data)` computed at the current state.
+
+        JAX impl: MJX's own forward stages (exactly `mjx.step`), with the controller evaluated
+        between the velocity and actuation stages, so kinematics, mass matrix and bias are
+        computed once per substep. Other impls: the controller recomputes them with the JAX
+        smooth functions (see `osc.arm_dynamics`), then the impl's `mjx.step` runs.
+        """
+        if self.cfg.impl != "jax":
+            dyn = osc.arm_dynamics(self.smooth_model, self._template, self.info, d.qpos, d.qvel)
+            return mjx.step(m, d.replace(ctrl=control(dyn, d)))
+        d = mjx.fwd_velocity(m, mjx.fwd_position(m, d))
+        d = d.replace(ctrl=control(osc.arm_terms(m, d, self.info), d))
+        d = mjx.fwd_acceleration(m, mjx.fwd_actuation(m, d))
+        # as in mjx.forward: without constraint rows the smooth acceleration is the answer
+        d = mjx.solve(m, d) if d._impl.efc_J.size else d.replace(qacc=d.qacc_smooth)
+        return mjx.euler(m, d)
+
     def step(self, state: State, action: jax.Array) -> State:
         """One 10 Hz control step: target update, suction logic, 50 OSC+physics substeps."""
         c, info = self.cfg, self.info
@@ -273,21 +307,24 @@ class WindowInsertionEnv:
         # suction: held while commanded and not torn off; a released cup re-grips only at its spot
         slip_pos, slip_rot = self._slip(data, dyn)
         within = (slip_pos < c.slip_limit) & (slip_rot < jnp.deg2rad(c.slip_limit_rot_deg))
-        attached = (action[6] > 0) & within & (state.info["attached"] | (slip_pos < c.capture_radius))
+        attached = (
+            (action[6] > 0) & within & (state.info["attached"] | (slip_pos < c.capture_radius))
+        )
         data = data.replace(eq_active=data.eq_active.at[info.suction_eq].set(attached))
 
         m = self._world_model(state.info["friction"])
         q_nom = jnp.asarray(info.q_staging)
         payload = attached.astype(jnp.float32)
 
-        def substep(d, _):
-            dy = osc.arm_dynamics(self.smooth_model, self._template, info, d.qpos, d.qvel)
+        def control(dy: osc.ArmDynamics, d: mjx.Data) -> jax.Array:
             qa, va = d.qpos[info.arm_qpos_adr], d.qvel[info.arm_dof_adr]
             tau = osc.osc_torque(
                 dy, qa, va, target_pos, target_quat, q_nom, payload, c.osc, info, self._gravity
             )
-            ctrl = jnp.zeros_like(d.ctrl).at[: ACTION_DIM].set(tau)
-            return mjx.step(m, d.replace(ctrl=ctrl)), None
+            return jnp.zeros_like(d.ctrl).at[:ACTION_DIM].set(tau)
+
+        def substep(d, _):
+            return self._physics_substep(m, d, control), None
 
         new_data, _ = jax.lax.scan(substep, data, None, length=c.n_substeps)
 
@@ -397,7 +434,8 @@ class WindowInsertionEnv:
                 dyn.tcp_pos + rot[:, 2] * info.grasp_offset
             )
             rel = quat_mul(
-                data.qpos[info.panel_qpos_adr + 3 : info.panel_qpos_adr + 7], quat_conj(dyn.tcp_quat)
+                data.qpos[info.panel_qpos_adr + 3 : info.panel_qpos_adr + 7],
+                quat_conj(dyn.tcp_quat),
             )
             state = jnp.concatenate(
                 [
@@ -436,29 +474,29 @@ def contact_summary(data: mjx.Data, info: scene.SceneInfo) -> tuple[jax.Array, j
     normal force is the sum of its 2 (condim - 1) pyramid-edge forces (mju_decodePyramid).
     """
     impl = data._impl
-    if hasattr(impl, "contact"):  # JAX implementation
+    buck = jnp.asarray(info.buck_geoms)
+    if hasattr(impl, "contact"):  # JAX implementation: contacts are per world, static count
         con = impl.contact
-        dist, geom, adr, dim = con.dist, con.geom, con.efc_address, con.dim
-        force = impl.efc_force
-    else:  # Warp implementation: flat per-world contact arrays
-        dist, geom, adr, dim = (
-            impl.contact__dist,
-            impl.contact__geom,
-            impl.contact__efc_address[..., 0],
-            impl.contact__dim,
-        )
-        force = impl.efc__force
-    if dist.shape[0] == 0:
-        return jnp.zeros(len(info.buck_geoms)), jnp.zeros(())
-    active = dist < 0
-    rows = jnp.asarray(adr)[:, None] + jnp.arange(4)[None, :]
-    rows_valid = jnp.arange(4)[None, :] < 2 * (jnp.asarray(dim)[:, None] - 1)
-    normal = jnp.sum(jnp.where(rows_valid, force[jnp.clip(rows, 0, force.shape[0] - 1)], 0.0), 1)
-    normal = jnp.where(active & (jnp.asarray(adr) >= 0), normal, 0.0)
-    surface = (geom[:, :, None] == jnp.asarray(info.buck_geoms)[None, None, :]).any(axis=1)
-    surface_force = jnp.sum(normal[:, None] * surface, axis=0)
-    penetration = jnp.maximum(0.0, -jnp.min(jnp.where(active, dist, 0.0)))
-    return surface_force, penetration
+        if con.dist.shape[0] == 0:
+            return jnp.zeros(len(info.buck_geoms)), jnp.zeros(())
+        active = (con.dist < 0) & (jnp.asarray(con.efc_address) >= 0)
+        rows = jnp.asarray(con.efc_address)[:, None] + jnp.arange(4)[None, :]
+        in_cone = jnp.arange(4)[None, :] < 2 * (jnp.asarray(con.dim)[:, None] - 1)
+        edge = impl.efc_force[jnp.clip(rows, 0, impl.efc_force.shape[0] - 1)]
+        normal = jnp.where(active, jnp.sum(jnp.where(in_cone, edge, 0.0), axis=1), 0.0)
+        on_surface = (con.geom[:, :, None] == buck[None, None, :]).any(axis=1)  # (ncon, 5)
+        penetration = jnp.maximum(0.0, -jnp.min(jnp.where(active, con.dist, 0.0)))
+        return jnp.sum(normal[:, None] * on_surface, axis=0), penetration
+    # Warp implementation: contacts live in arrays shared by all worlds (not vmapped), while the
+    # constraint rows are per world; each contact row names its contact through efc__id.
+    in_use = jnp.arange(impl.efc__type.shape[-1]) < impl.nefc  # rows past nefc are stale
+    is_contact = in_use & (impl.efc__type == int(mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL))
+    cid = jnp.where(is_contact, impl.efc__id, 0)
+    geom = impl.contact__geom[cid]  # (njmax, 2)
+    on_surface = (geom[:, :, None] == buck[None, None, :]).any(axis=1) & is_contact[:, None]
+    surface_force = jnp.sum(jnp.where(on_surface, impl.efc__force[:, None], 0.0), axis=0)
+    dist = jnp.where(is_contact, impl.contact__dist[cid], 0.0)
+    return surface_force, jnp.maximum(0.0, -jnp.min(dist))
 
 
 def make_mj_data(env: WindowInsertionEnv, state: State) -> mujoco.MjData:

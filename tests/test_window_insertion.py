@@ -1,0 +1,248 @@
+"""The window-insertion env: agreement with MuJoCo C, task physics, jit hygiene."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from iil_jax.envs import STATE_DIM, EnvConfig, InitialCondition, SceneConfig, WindowInsertionEnv
+from iil_jax.envs import scene as scene_lib
+from iil_jax.envs.window_insertion import make_mj_data
+from tests import reference
+
+PUSH = jnp.array([1.0, 0, 0, 0, 0, 0, 1.0])  # full-speed push along the insertion axis, suction on
+
+
+def _c_rollout(env, state, actions):
+    """MuJoCo C + the numpy OSC reference, same control logic as env.step (suction held)."""
+    m, info, cfg = env.mj_model, env.info, env.cfg
+    d = make_mj_data(env, state)
+    centre = info.staging_pos - info.insertion_axis * info.grasp_offset
+    panel, tcp = [], []
+    for a in np.asarray(actions, np.float64):
+        mujoco.mj_forward(m, d)
+        pos, quat, *_ = reference.arm_terms(m, d, info)
+        target_pos = np.clip(
+            pos + cfg.max_delta_pos * a[:3], centre - cfg.workspace, centre + cfg.workspace
+        )
+        dq = np.zeros(4)
+        rv = np.deg2rad(cfg.max_delta_rot_deg) * a[3:6]
+        angle = np.linalg.norm(rv)
+        mujoco.mju_axisAngle2Quat(dq, rv / angle if angle > 0 else np.array([1.0, 0, 0]), angle)
+        target_quat = np.zeros(4)
+        mujoco.mju_mulQuat(target_quat, dq, quat)
+        for _ in range(cfg.n_substeps):
+            mujoco.mj_forward(m, d)
+            d.ctrl[:7] = reference.osc_torque(
+                m, d, info, target_pos, target_quat, info.q_staging, cfg.osc
+            )
+            mujoco.mj_step(m, d)
+        pa = info.panel_qpos_adr
+        panel.append(d.qpos[pa : pa + 3].copy())
+        mujoco.mj_kinematics(m, d)
+        tcp.append(d.site_xpos[info.tcp_site].copy())
+    return np.array(panel), np.array(tcp)
+
+
+def test_mjx_trajectory_matches_mujoco_c(env, jit_env):
+    """Free-space moves, then a push that seats the panel against the stop (contact)."""
+    reset, step = jit_env
+    state = reset(jax.random.key(0), InitialCondition.make(pos_offset=(0.0, 0.0005, -0.0003)))
+    actions = np.zeros((16, 7), np.float32)
+    actions[:, 6] = 1.0
+    actions[0:2, 1] = 0.4  # sideways
+    actions[2:4, 1] = -0.4
+    actions[4, 5] = 0.3  # yaw and back
+    actions[5, 5] = -0.3
+    actions[6:, 0] = 1.0  # push in and seat
+    c_panel, c_tcp = _c_rollout(env, state, actions)
+    x_panel, x_tcp = [], []
+    for a in actions:
+        state = step(state, jnp.asarray(a))
+        pa = env.info.panel_qpos_adr
+        x_panel.append(np.asarray(state.data.qpos[pa : pa + 3]))
+        x_tcp.append(np.asarray(state.obs["proprio"][14:17]))
+    x_panel, x_tcp = np.array(x_panel), np.array(x_tcp)
+    assert float(state.info["success"]) == 1.0  # the sequence does seat
+    err = np.abs(x_panel - c_panel)
+    print("panel |MJX - C| per step (mm), x y z:\n", np.round(err * 1e3, 4))
+    # Stated tolerance. Free space (first 10 steps): 0.02 mm for the tcp and the panel. In contact:
+    # 0.1 mm along the insertion axis; laterally the panel floats inside the gap, where MJX (4
+    # contacts per box pair) and C (up to 8) may rest it against different jambs, so up to half
+    # the clearance.
+    np.testing.assert_allclose(x_tcp[:10], c_tcp[:10], atol=2e-5)
+    np.testing.assert_allclose(x_panel[:10], c_panel[:10], atol=2e-5)
+    assert err[:, 0].max() < 1e-4
+    assert err[:, 1:].max() < env.info.clearance / 2
+
+
+def test_split_substep_equals_mjx_step(env, jit_env):
+    """The JAX-impl substep (controller between MJX's forward stages) is exactly mjx.step."""
+    from mujoco import mjx
+
+    reset, _ = jit_env
+    state = reset(jax.random.key(0), InitialCondition.make((0, 0, 0), (0, 0, 1.0)))
+    tau = jnp.asarray(np.random.default_rng(0).uniform(-20, 20, 7), jnp.float32)
+    control = lambda dyn, d: jnp.zeros_like(d.ctrl).at[:7].set(tau + 0 * dyn.bias)
+    m = env._world_model(state.info["friction"])
+    ours = jax.jit(lambda d: env._physics_substep(m, d, control))(state.data)
+    ref = jax.jit(lambda d: mjx.step(m, d.replace(ctrl=d.ctrl.at[:7].set(tau))))(state.data)
+    np.testing.assert_allclose(ours.qpos, ref.qpos, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(ours.qvel, ref.qvel, rtol=0, atol=1e-6)
+
+
+def _push(step, state, n, action=PUSH):
+    """Steps `n` times; returns the final state and the per-step metrics as numpy arrays."""
+    hist = []
+    for _ in range(n):
+        state = step(state, action)
+        hist.append({k: float(v) for k, v in state.metrics.items()})
+    return state, {k: np.array([h[k] for h in hist]) for k in hist[0]}
+
+
+def test_aligned_push_seats_and_succeeds(env, jit_env):
+    reset, step = jit_env
+    state = reset(jax.random.key(0), InitialCondition.make())
+    state, hist = _push(step, state, 10)
+    assert hist["env/success"].max() == 1.0
+    first = int(np.argmax(hist["env/success"]))
+    assert first < 10 and float(state.info["terminated"]) == 1.0
+    assert hist["env/insertion_depth"][first] == pytest.approx(
+        env.cfg.scene.panel_thickness, abs=2e-3
+    )
+    assert hist["env/max_penetration"].max() < env.info.clearance / 4
+
+
+@pytest.mark.parametrize(
+    "pos_offset, rot_offset",
+    [
+        ((0, 0, 0), (1.0, 0, 0)),  # 1 deg about the insertion axis: entry wedging
+        ((0, 0, 0), (0, 0, 5.0)),  # 5 deg yaw
+        ((0, 0.003, 0), (0, 0, 5.0)),  # 5 deg yaw with 3 mm lateral offset
+        ((0, 0, -0.002), (0, 3.0, 0)),  # 3 deg pitch, 2 mm low
+    ],
+    ids=["roll1", "yaw5", "yaw5_y3mm", "pitch3_z2mm"],
+)
+def test_inadmissible_rotations_jam(env, jit_env, pos_offset, rot_offset):
+    """A straight push cannot seat what the clearance cannot admit: no seating, contact force
+    builds up and stays, and the panel never sinks into the buck."""
+    reset, step = jit_env
+    state = reset(jax.random.key(0), InitialCondition.make(pos_offset, rot_offset))
+    state, hist = _push(step, state, 25)
+    assert hist["env/success"].max() == 0.0
+    assert hist["env/insertion_depth"][-1] < env.cfg.scene.panel_thickness - 0.01
+    force = hist["env/max_contact_force"]
+    # free at first, then a sustained (stick-slip, so fluctuating) jamming force
+    assert force[0] == 0.0 and force[-5:].mean() > 50.0 and force.max() > 100.0
+    assert hist["env/max_penetration"].max() < env.info.clearance / 4
+
+
+def test_friction_is_per_world_and_matters(env, jit_env):
+    """Buck friction comes from the world's own model field: same pose, different mu, different
+    outcome of a jam-prone push (the 3 deg pitch, 2 mm low case)."""
+    reset, step = jit_env
+    depths = []
+    for mu in (0.4, 0.8):
+        state = reset(jax.random.key(0), InitialCondition.make((0, 0, 0.0), (0, 0, 2.5), mu))
+        state, hist = _push(step, state, 12, jnp.array([1.0, 0, 0, 0, 0, 0.05, 1.0]))
+        depths.append(hist["env/insertion_depth"])
+    assert np.abs(depths[0] - depths[1]).max() > 1e-4
+
+
+def test_same_key_same_trajectory(jit_env):
+    reset, step = jit_env
+    rng = np.random.default_rng(0)
+    actions = jnp.asarray(rng.uniform(-1, 1, (6, 7)).astype(np.float32)).at[:, 6].set(1.0)
+    runs = []
+    for _ in range(2):
+        state = reset(jax.random.key(7), InitialCondition.make((0.001, 0, 0), (0, 1.0, 0), 0.5))
+        traj = []
+        for a in actions:
+            state = step(state, a)
+            traj.append(np.asarray(state.data.qpos))
+        runs.append(np.array(traj))
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_observation_shapes_and_values(env, jit_env):
+    reset, _ = jit_env
+    state = reset(jax.random.key(0), InitialCondition.make())
+    assert state.obs["proprio"].shape == (18,) and state.obs["state"].shape == (STATE_DIM,)
+    chex.assert_tree_all_finite(state.obs)
+    # proprio = (q, qdot, suction-face position, g)
+    np.testing.assert_allclose(state.obs["proprio"][:7], env.info.q_staging, atol=1e-4)
+    assert float(state.obs["proprio"][17]) == 1.0
+    spec = env.observation_spec()
+    assert spec["state"][0] == (STATE_DIM,)
+
+
+def test_release_drops_the_panel(env, jit_env):
+    """g < 0 releases suction in free space: the panel falls, the episode terminates unseated."""
+    reset, step = jit_env
+    state = reset(jax.random.key(0), InitialCondition.make())
+    release = jnp.array([0, 0, 0, 0, 0, 0, -1.0])
+    for _ in range(6):
+        state = step(state, release)
+        if float(state.done):
+            break
+    assert float(state.info["terminated"]) == 1.0 and float(state.reward) == 0.0
+    assert float(state.obs["proprio"][17]) == 0.0
+    assert float(state.metrics["env/suction_slip"]) > env.cfg.slip_limit
+
+
+def test_diverged_world_is_flagged_and_never_nan(env, jit_env):
+    reset, step = jit_env
+    state = reset(jax.random.key(0), InitialCondition.make())
+    bad = state.replace(data=state.data.replace(qvel=state.data.qvel.at[0].set(jnp.nan)))
+    out = step(bad, PUSH)
+    assert float(out.info["diverged"]) == 1.0 and float(out.metrics["env/diverged"]) == 1.0
+    assert float(out.done) == 1.0 and float(out.info["truncated"]) == 1.0
+    assert float(out.info["terminated"]) == 0.0 and float(out.reward) == 0.0
+    chex.assert_tree_all_finite(out.obs)
+    fast = state.replace(data=state.data.replace(qvel=state.data.qvel.at[1].set(1e4)))
+    assert float(step(fast, PUSH).info["diverged"]) == 1.0
+
+
+@pytest.mark.parametrize(
+    "overrides, key",
+    [
+        ({"impl": "cuda"}, "env.impl"),
+        ({"obs_mode": "rgb"}, "env.obs_mode"),
+        ({"horizon": 0}, "env.horizon"),
+        ({"obs_mode": "pixels"}, "env.obs_mode"),
+        ({"scene": SceneConfig(clearance=-0.001)}, "env.scene.clearance"),
+        ({"friction_low": 0.9}, "env.friction_low"),
+    ],
+)
+def test_bad_config_is_rejected_naming_the_key(overrides, key):
+    with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+        WindowInsertionEnv(EnvConfig(**overrides))
+
+
+def test_clearance_from_compiled_geometry():
+    """Opening = panel + clearance in width and height, measured between jamb faces."""
+    for clearance in (0.002, 0.003):
+        m, info = scene_lib.build(SceneConfig(clearance=clearance))
+        (pl, sl), (pr, sr), (ph, sh), (ps, ss) = (
+            (m.geom_pos[m.geom(n).id], m.geom_size[m.geom(n).id])
+            for n in ("buck_left", "buck_right", "buck_head", "buck_sill")
+        )
+        width = (pr[1] - sr[1]) - (pl[1] + sl[1])
+        height = (ph[2] - sh[2]) - (ps[2] + ss[2])
+        panel = 2 * m.geom_size[m.geom("window").id]
+        assert width == pytest.approx(panel[0] + clearance, abs=1e-9)
+        assert height == pytest.approx(panel[1] + clearance, abs=1e-9)
+        assert info.clearance == clearance
+        # the stop sits right behind the jambs; only the panel and buck_* can collide
+        assert ps[0] == pytest.approx(m.geom_pos[m.geom("buck_stop").id][0] - sl[0] - 0.01)
+        arm = [
+            i
+            for i in range(m.ngeom)
+            if m.geom_bodyid[i] not in (0, info.panel_body)
+            and m.body_rootid[m.geom_bodyid[i]] != m.body("buck").id
+        ]
+        assert all(m.geom_contype[i] == 0 and m.geom_conaffinity[i] == 0 for i in arm)

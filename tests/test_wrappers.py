@@ -1,0 +1,93 @@
+"""Batched worlds with auto-reset: finiteness over a long random rollout, resets, randomisation."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from iil_jax.envs import InitialCondition
+from iil_jax.envs.wrappers import resolve_batch_mode
+
+
+@pytest.fixture(scope="module")
+def jit_batch(env, batch_env):
+    """One compiled batched reset (random starts are sampled outside it) and one batched step:
+    each compiles an MJX program for tens of seconds on CPU, so every test here shares them."""
+    sample = jax.jit(jax.vmap(env.sample_initial_condition))
+    reset = jax.jit(chex.assert_max_traces(batch_env.reset, n=1))
+    step = jax.jit(chex.assert_max_traces(batch_env.step, n=1))
+
+    def random_reset(key):
+        key_init, key_reset = jax.random.split(key)
+        return reset(key_reset, sample(jax.random.split(key_init, batch_env.num_envs)))
+
+    return random_reset, reset, step
+
+
+def test_batch_mode_defaults_to_map_on_cpu():
+    assert resolve_batch_mode("auto") == ("map" if jax.default_backend() == "cpu" else "vmap")
+    assert resolve_batch_mode("vmap") == "vmap"
+
+
+def test_randomisation_varies_per_world(batch_env, jit_batch):
+    reset, _, _ = jit_batch
+    state = reset(jax.random.key(1))
+    fr = np.asarray(state.info["friction"])
+    assert fr.shape == (2, 5) and np.all((fr >= 0.4) & (fr <= 0.8))
+    assert np.abs(fr[0] - fr[1]).min() > 0  # every surface differs between the two worlds
+    assert len(np.unique(fr)) == fr.size
+    init = state.info["init"]
+    assert np.all(np.abs(np.asarray(init.pos_offset)) <= 0.005)
+    assert np.all(np.abs(np.asarray(init.rot_offset_deg)) <= 5.0)
+    assert not np.allclose(init.pos_offset[0], init.pos_offset[1])
+    qpos = np.asarray(state.data.qpos)
+    assert not np.allclose(qpos[0], qpos[1])  # the arm really starts elsewhere (IK per world)
+
+
+def test_long_random_rollout_stays_finite_and_resets(batch_env, jit_batch):
+    """600 control steps (a full horizon) of random actions over two worlds."""
+    reset, _, roll, _ = jit_batch
+    state = reset(jax.random.key(2))
+    key = jax.random.key(3)
+    actions = jax.random.uniform(key, (600, 2, 7), minval=-1.0, maxval=1.0)
+    actions = actions.at[..., 6].set(jnp.where(actions[..., 6] > -0.6, 1.0, -1.0))
+    final, out = roll(state, actions)
+    chex.assert_tree_all_finite((final.obs, out))
+    done = np.asarray(out["done"])
+    assert done.sum() >= 1  # drops, timeouts: worlds did finish and restart
+    np.testing.assert_array_equal(
+        done, np.asarray(out["terminated"]) + np.asarray(out["truncated"])
+    )
+    assert np.all(np.asarray(final.info["step"]) < 600)
+    assert np.all(np.asarray(out["reward"]) == np.asarray(out["success"]))
+
+
+def test_auto_reset_after_success_keeps_terminal_obs(batch_env, jit_batch):
+    _, pinned, step = jit_batch
+    init = jax.tree.map(lambda x: jnp.stack([x, x]), InitialCondition.make())
+    state = pinned(jax.random.key(4), init)
+    push = jnp.tile(jnp.array([1.0, 0, 0, 0, 0, 0, 1.0]), (2, 1))
+    for _ in range(10):
+        state = step(state, push)
+        if float(state.done[0]):
+            break
+    assert float(state.reward[0]) == 1.0 and float(state.info["terminated"][0]) == 1.0
+    assert int(state.info["step"][0]) == 0  # the world restarted...
+    seated = np.asarray(state.info["terminal_obs"]["state"][0])
+    restarted = np.asarray(state.obs["state"][0])
+    assert abs(seated[18]) < 0.2 and restarted[18] < -5  # ...and the axial error (cm) shows it
+
+
+def test_diverged_world_is_reset_and_counted(batch_env, jit_batch):
+    reset, _, step = jit_batch
+    state = reset(jax.random.key(5))
+    qvel = state.data.qvel.at[0, 3].set(jnp.inf)
+    state = state.replace(data=state.data.replace(qvel=qvel))
+    out = step(state, jnp.zeros((2, 7)).at[:, 6].set(1.0))
+    assert np.asarray(out.metrics["env/diverged"]).tolist() == [1.0, 0.0]
+    assert np.asarray(out.info["truncated"]).tolist() == [1.0, 0.0]
+    assert int(out.info["step"][0]) == 0 and int(out.info["step"][1]) == 1
+    chex.assert_tree_all_finite((out.obs, out.data.qpos, out.data.qvel, out.reward))
