@@ -207,7 +207,7 @@ class GaussianBCAgent(struct.PyTreeNode):
         batch = augment_batch(key_aug, batch, self.config.encoder, self.config.augment_pad)
         grads, info = jax.grad(self.loss, has_aux=True)(self.params, batch)
         updates, opt_state = self.tx.update(grads, self.opt_state, self.params)
-        info["actor/grad_norm"] = optax.global_norm(grads)
+        info["actor/grad_norm"] = optax.tree.norm(grads)
         agent = self.replace(
             rng=rng, params=optax.apply_updates(self.params, updates), opt_state=opt_state,
             step=self.step + 1,

@@ -304,6 +304,7 @@ class Critic(nn.Module):
 
     One encoder feeds all ensemble heads (for pixels, an ensemble of ResNets would double the
     cost for little gain; HIL-SERL shares it too). Heads are independent via :func:`ensemblize`.
+    ``encode`` / ``heads`` let a loss reuse one encoder pass for several action sets.
     """
 
     hidden_dims: Sequence[int]
@@ -312,20 +313,28 @@ class Critic(nn.Module):
     layer_norm: bool = True
     encoder: EncoderConfig = dataclasses.field(default_factory=EncoderConfig)
 
-    @nn.compact
-    def __call__(self, obs: Mapping[str, jax.Array], actions: jax.Array) -> jax.Array:
-        features = ObsEncoder(self.encoder, name="obs_encoder")(obs)
-        heads = ensemblize(_QHead, self.num_qs)(
-            self.hidden_dims, self.activation, self.layer_norm, name="heads"
+    def setup(self) -> None:
+        self.obs_encoder = ObsEncoder(self.encoder)
+        self.ensemble = ensemblize(_QHead, self.num_qs)(
+            self.hidden_dims, self.activation, self.layer_norm
         )
-        return heads(jnp.concatenate([features, actions], axis=-1))
+
+    def encode(self, obs: Mapping[str, jax.Array]) -> jax.Array:
+        return self.obs_encoder(obs)
+
+    def heads(self, features: jax.Array, actions: jax.Array) -> jax.Array:
+        return self.ensemble(jnp.concatenate([features, actions], axis=-1))
+
+    def __call__(self, obs: Mapping[str, jax.Array], actions: jax.Array) -> jax.Array:
+        return self.heads(self.encode(obs), actions)
 
 
 class GaussianPolicy(nn.Module):
     """Diagonal Gaussian head: obs -> ``(mean [N, D], log_std [N, D])`` before any squashing.
 
-    ``log_std`` is squashed smoothly into ``[log_std_min, log_std_max]`` (no hard clip, so its
-    gradient never dies).
+    ``log_std`` is soft-clamped into ``[log_std_min, log_std_max]`` with two softplus walls
+    (PETS / MBPO): identity in the middle, so the initial std is about 1, and no hard clip
+    whose gradient would die.
     """
 
     action_dim: int
@@ -341,9 +350,9 @@ class GaussianPolicy(nn.Module):
         features = ObsEncoder(self.encoder, name="obs_encoder")(obs)
         hidden = MLP(self.hidden_dims, None, self.activation, self.layer_norm)(features)
         mean = nn.Dense(self.action_dim, kernel_init=default_init(), name="mean")(hidden)
-        raw = nn.Dense(self.action_dim, kernel_init=default_init(), name="log_std")(hidden)
-        unit = 0.5 * (jnp.tanh(raw) + 1.0)
-        log_std = self.log_std_min + (self.log_std_max - self.log_std_min) * unit
+        log_std = nn.Dense(self.action_dim, kernel_init=default_init(), name="log_std")(hidden)
+        log_std = self.log_std_max - jax.nn.softplus(self.log_std_max - log_std)
+        log_std = self.log_std_min + jax.nn.softplus(log_std - self.log_std_min)
         return mean, log_std
 
 
@@ -447,5 +456,5 @@ def check_positive(name: str, value: float) -> None:
 
 
 def check_dims(name: str, dims: tuple[int, ...]) -> None:
-    if not isinstance(dims, tuple) or any(int(d) <= 0 for d in dims):
-        raise ValueError(f"{name} must be a tuple of positive ints, got {dims!r}")
+    if not isinstance(dims, tuple) or not dims or any(int(d) <= 0 for d in dims):
+        raise ValueError(f"{name} must be a non-empty tuple of positive ints, got {dims!r}")

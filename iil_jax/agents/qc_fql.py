@@ -177,10 +177,13 @@ class QCFQLAgent(struct.PyTreeNode):
     def euler_sample(self, flow_params: Params, obs: Any, noise: jax.Array) -> jax.Array:
         """Integrate the teacher from ``noise [N, D]`` at t=0 to t=1 in ``flow_steps`` Euler
         steps (t_i = i / steps) and clip to [-1, 1] -> ``[N, D]``."""
-        net, steps = self.flow_net, self.config.flow_steps
-        variables = {"params": flow_params}
         # Observation features once, not once per Euler step (matters for the ResNet).
-        features = net.apply(variables, obs, method=FlowField.encode)
+        features = self.flow_net.apply({"params": flow_params}, obs, method=FlowField.encode)
+        return self.integrate(flow_params, features, noise)
+
+    def integrate(self, flow_params: Params, features: jax.Array, noise: jax.Array) -> jax.Array:
+        """:meth:`euler_sample` from precomputed observation features ``[N, F]``."""
+        net, steps, variables = self.flow_net, self.config.flow_steps, {"params": flow_params}
 
         def body(i: jax.Array, x: jax.Array) -> jax.Array:
             t = jnp.full((x.shape[0], 1), i.astype(jnp.float32) / steps)
@@ -219,14 +222,22 @@ class QCFQLAgent(struct.PyTreeNode):
         target = discounted_returns(batch, c.discount) + c.discount**c.horizon * bootstrap * next_q
         return jax.lax.stop_gradient(target), critic_weight(batch)
 
-    def flow_loss(self, flow_params: Params, batch: Batch, key: jax.Array) -> jax.Array:
-        """Conditional flow matching on the data chunk ``x_1``, masked per valid step."""
-        chunk = batch["actions"]
+    def flow_loss(
+        self, flow_params: Params, batch: Batch, key: jax.Array, features: jax.Array | None = None
+    ) -> jax.Array:
+        """Conditional flow matching on the data chunk ``x_1``, masked per valid step.
+
+        ``features`` (the teacher's encoding of ``batch['observations']``) may be passed to
+        share one encoder pass with the distillation target.
+        """
+        chunk, net = batch["actions"], self.flow_net
+        if features is None:
+            features = net.apply({"params": flow_params}, batch["observations"], method="encode")
         key_noise, key_time = jax.random.split(key)
         x0 = jax.random.normal(key_noise, chunk.shape)
         t = jax.random.uniform(key_time, (chunk.shape[0], 1))
         x_t = (1.0 - t) * x0 + t * chunk
-        v = self.flow_net.apply({"params": flow_params}, batch["observations"], x_t, t)
+        v = net.apply({"params": flow_params}, features, x_t, t, method=FlowField.velocity)
         # Steps after the episode's end belong to another episode: never imitate them.
         step_mask = jnp.repeat(batch["valid"], self.act_dim, axis=-1)
         return masked_mean(jnp.square(v - (chunk - x0)), step_mask)
@@ -242,6 +253,12 @@ class QCFQLAgent(struct.PyTreeNode):
         * the distillation target is a ``stop_gradient`` teacher sample.
         """
         c = self.config
+        if batch["actions"].shape[-1] != self.chunk_dim or batch["valid"].shape[-1] != c.horizon:
+            raise ValueError(
+                f"batch chunks do not match horizon={c.horizon}, act_dim={self.act_dim}: "
+                f"actions {batch['actions'].shape}, valid {batch['valid'].shape}; sample the "
+                f"buffer with the agent's horizon"
+            )
         key_flow, key_distill, key_next = jax.random.split(key, 3)
         obs, sg = batch["observations"], jax.lax.stop_gradient
         start_weight = batch["valid"][:, 0]  # 0 only for rows drawn from an empty buffer
@@ -249,11 +266,13 @@ class QCFQLAgent(struct.PyTreeNode):
         terms: dict[str, jax.Array] = {}
         info: dict[str, jax.Array] = {}
 
-        terms["flow"] = self.flow_loss(params["flow"], batch, key_flow)
+        # One teacher encoder pass serves the flow loss and (without gradient) the teacher target.
+        flow_features = self.flow_net.apply({"params": params["flow"]}, obs, method="encode")
+        terms["flow"] = self.flow_loss(params["flow"], batch, key_flow, flow_features)
 
         # Student: same noise into teacher (target, no gradient) and student.
         z = jax.random.normal(key_distill, (n, dim))
-        teacher = sg(self.euler_sample(sg(params["flow"]), obs, z))
+        teacher = sg(self.integrate(sg(params["flow"]), sg(flow_features), z))
         student = self.actor_net.apply({"params": params["actor"]}, obs, z)
         terms["distill"] = masked_mean(jnp.mean(jnp.square(student - teacher), -1), start_weight)
         data_mse = masked_mean(
@@ -267,7 +286,15 @@ class QCFQLAgent(struct.PyTreeNode):
         if not with_critic:
             return terms, info
 
-        qs = self.critic_net.apply({"params": sg(params["critic"])}, obs, jnp.clip(student, -1, 1))
+        # One critic encoder pass: with gradient for the TD loss, frozen for the actor's -Q.
+        critic = self.critic_net
+        critic_features = critic.apply({"params": params["critic"]}, obs, method="encode")
+        qs = critic.apply(
+            {"params": sg(params["critic"])},
+            sg(critic_features),
+            jnp.clip(student, -1.0, 1.0),
+            method="heads",
+        )
         q = qs.mean(axis=0)
         q_loss = -masked_mean(q, start_weight)
         q_scale = jnp.ones(())
@@ -286,7 +313,9 @@ class QCFQLAgent(struct.PyTreeNode):
             1.0,
         )
         target, weight = self.critic_target(self.target_critic, batch, next_actions)
-        q_data = self.critic_net.apply({"params": params["critic"]}, obs, batch["actions"])
+        q_data = critic.apply(
+            {"params": params["critic"]}, critic_features, batch["actions"], method="heads"
+        )
         terms["critic"] = masked_mean(jnp.square(q_data - target[None]), weight[None])
 
         info.update({
@@ -327,9 +356,9 @@ class QCFQLAgent(struct.PyTreeNode):
 
         grads, info = jax.grad(total_loss, has_aux=True)(self.params)
         params, opt_state = self._apply_grads(grads, ("critic", "flow", "actor"))
-        info["critic/grad_norm"] = optax.global_norm(grads["critic"])
-        info["actor/grad_norm"] = optax.global_norm(grads["actor"])
-        info["actor/flow_grad_norm"] = optax.global_norm(grads["flow"])
+        info["critic/grad_norm"] = optax.tree.norm(grads["critic"])
+        info["actor/grad_norm"] = optax.tree.norm(grads["actor"])
+        info["actor/flow_grad_norm"] = optax.tree.norm(grads["flow"])
         target = polyak(self.target_critic, params["critic"], self.config.tau)
         agent = self.replace(
             rng=rng, params=params, target_critic=target, opt_state=opt_state, step=self.step + 1
@@ -354,8 +383,8 @@ class QCFQLAgent(struct.PyTreeNode):
         grads, info = jax.grad(bc_loss, has_aux=True)(policy)
         params, opt_state = self._apply_grads(grads, ("flow", "actor"))
         info["actor/loss"] = info["actor/flow_loss"] + info["actor/distill_loss"]
-        info["actor/grad_norm"] = optax.global_norm(grads["actor"])
-        info["actor/flow_grad_norm"] = optax.global_norm(grads["flow"])
+        info["actor/grad_norm"] = optax.tree.norm(grads["actor"])
+        info["actor/flow_grad_norm"] = optax.tree.norm(grads["flow"])
         agent = self.replace(rng=rng, params=params, opt_state=opt_state, step=self.step + 1)
         return agent, info
 

@@ -158,11 +158,16 @@ class SACAgent(struct.PyTreeNode):
             rng=key_agent, params={}, target_critic={}, opt_state={},
             step=jnp.zeros((), jnp.int32), config=config, act_dim=int(act_dim),
         )  # fmt: skip
+
         actions = jnp.zeros((_batch_size(example_obs), act_dim), jnp.float32)
         params = {
             "actor": shell.actor_net.init(key_actor, example_obs)["params"],
             "critic": shell.critic_net.init(key_critic, example_obs, actions)["params"],
-            "temperature": {"log_alpha": jnp.log(jnp.asarray(config.init_temperature))},
+            # Explicit float32: a weakly-typed scalar would change type after the first update
+            # and force a retrace.
+            "temperature": {
+                "log_alpha": jnp.log(jnp.asarray(config.init_temperature, jnp.float32))
+            },
         }
         opt_state = {name: shell.tx.init(p) for name, p in params.items()}
         return shell.replace(params=params, target_critic=params["critic"], opt_state=opt_state)
@@ -181,6 +186,26 @@ class SACAgent(struct.PyTreeNode):
         return self.policy(self.params["actor"], obs, key)[0]
 
     # ------------------------------------------------------------------------------ losses
+    def critic_target(
+        self,
+        target_critic: Params,
+        batch: Batch,
+        next_actions: jax.Array,
+        next_logp: jax.Array,
+        alpha: jax.Array,
+    ) -> tuple[jax.Array, jax.Array]:
+        """One-step target ``r + gamma (1 - terminated) [agg_i Qbar_i(s', a') - alpha log pi]``
+        (entropy term only with ``backup_entropy``) and the loss weight, both ``[N]``."""
+        c = self.config
+        next_qs = self.critic_net.apply(
+            {"params": target_critic}, batch["next_observations"], next_actions
+        )
+        next_q = next_qs.min(axis=0) if c.critic_agg == "min" else next_qs.mean(axis=0)
+        if c.backup_entropy:
+            next_q = next_q - alpha * next_logp
+        target = discounted_returns(batch, c.discount) + c.discount * batch["masks"][:, -1] * next_q
+        return jax.lax.stop_gradient(target), critic_weight(batch)
+
     def loss_terms(
         self, params: dict[str, Params], batch: Batch, key: jax.Array
     ) -> tuple[dict[str, jax.Array], dict[str, jax.Array]]:
@@ -195,7 +220,7 @@ class SACAgent(struct.PyTreeNode):
                 f"SAC is step-wise (h = 1): expected actions [N, {self.act_dim}], "
                 f"got {batch['actions'].shape}; sample the buffer with horizon=1"
             )
-        c, sg = self.config, jax.lax.stop_gradient
+        sg = jax.lax.stop_gradient
         key_next, key_actor = jax.random.split(key)
         obs = batch["observations"]
         start_weight = batch["valid"][:, 0]
@@ -204,21 +229,21 @@ class SACAgent(struct.PyTreeNode):
         next_actions, next_logp = self.policy(
             sg(params["actor"]), batch["next_observations"], key_next
         )
-        next_qs = self.critic_net.apply(
-            {"params": self.target_critic}, batch["next_observations"], next_actions
+        target, weight = self.critic_target(
+            self.target_critic, batch, next_actions, next_logp, sg(alpha)
         )
-        next_q = next_qs.min(axis=0) if c.critic_agg == "min" else next_qs.mean(axis=0)
-        if c.backup_entropy:
-            next_q = next_q - sg(alpha) * next_logp
-        target = sg(
-            discounted_returns(batch, c.discount) + c.discount * batch["masks"][:, -1] * next_q
+        # One critic encoder pass: with gradient for the TD loss, frozen for the actor's -Q.
+        critic = self.critic_net
+        features = critic.apply({"params": params["critic"]}, obs, method="encode")
+        q_data = critic.apply(
+            {"params": params["critic"]}, features, batch["actions"], method="heads"
         )
-        weight = critic_weight(batch)
-        q_data = self.critic_net.apply({"params": params["critic"]}, obs, batch["actions"])
         critic_loss = masked_mean(jnp.square(q_data - target[None]), weight[None])
 
         actions, logp = self.policy(params["actor"], obs, key_actor)
-        q_pi = self.critic_net.apply({"params": sg(params["critic"])}, obs, actions).mean(axis=0)
+        q_pi = critic.apply(
+            {"params": sg(params["critic"])}, sg(features), actions, method="heads"
+        ).mean(axis=0)
         actor_loss = masked_mean(sg(alpha) * logp - q_pi, start_weight)
 
         entropy = -masked_mean(logp, start_weight)
@@ -258,8 +283,8 @@ class SACAgent(struct.PyTreeNode):
         for name in ("critic", "actor", "temperature"):
             updates, opt_state[name] = self.tx.update(grads[name], opt_state[name], params[name])
             params[name] = optax.apply_updates(params[name], updates)
-        info["critic/grad_norm"] = optax.global_norm(grads["critic"])
-        info["actor/grad_norm"] = optax.global_norm(grads["actor"])
+        info["critic/grad_norm"] = optax.tree.norm(grads["critic"])
+        info["actor/grad_norm"] = optax.tree.norm(grads["actor"])
         target = polyak(self.target_critic, params["critic"], self.config.tau)
         agent = self.replace(
             rng=rng, params=params, target_critic=target, opt_state=opt_state, step=self.step + 1

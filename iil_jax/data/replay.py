@@ -16,8 +16,9 @@ A transition is a dict with (leading axis ``B``):
   or ``{'proprio': f32[B, 18], 'wrist': u8[B, 128, 128, 3], 'side': u8[B, 128, 128, 3]}``).
 * ``action f32[B, A]``, ``reward f32[B]``, ``terminated bool[B]`` (success / true end: no
   bootstrap), ``truncated bool[B]`` (time-out: bootstrap), ``intervened bool[B]``.
-* ``next_obs``: same pytree as ``obs``. Only read where the episode ended
-  (``terminated | truncated``); see below.
+* ``next_obs``: same pytree as ``obs``, the observation *after* the step and before any
+  auto-reset. Required, but only stored where the episode ended (``terminated | truncated``);
+  see below.
 
 Next observations are not stored twice
 --------------------------------------
@@ -140,8 +141,13 @@ def insert(buffer: ReplayBuffer, transitions: Transition) -> ReplayBuffer:
     envs = jnp.arange(buffer.num_envs)
     slot = buffer.final_ptr  # [B]
 
+    if "next_obs" not in transitions:
+        raise KeyError(
+            "transitions need 'next_obs' (the observation after the step, before any auto-reset);"
+            " it is stored only where the episode ended"
+        )
     # Final frames: write only where an episode ended; elsewhere rewrite the old value.
-    next_obs = transitions.get("next_obs", transitions["obs"])
+    next_obs = transitions["next_obs"]
 
     def write_final(store: jax.Array, x: jax.Array) -> jax.Array:
         old = store[slot, envs]

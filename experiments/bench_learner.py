@@ -1,0 +1,152 @@
+"""Learner throughput: gradient updates per second for QC-FQL and SAC on state observations.
+
+Each measurement runs ``--iters`` updates inside one jitted ``lax.scan`` (the way the trainer
+calls the learner), after a warm-up call that compiles and runs once, and times ``--repeats``
+further calls with ``block_until_ready``. Two modes:
+
+* ``learner``: the same fixed batch every step (pure update cost);
+* ``replay``: a fresh ``sample_chunks`` draw from an on-device buffer every step (update plus
+  chunk sampling, as in training).
+
+Usage::
+
+    python experiments/bench_learner.py                       # defaults: batch 256, obs dim 40
+    python experiments/bench_learner.py --batch 1024 --iters 500 --agents qc_fql
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from iil_jax.agents import QCFQLAgent, QCFQLConfig, SACAgent, SACConfig
+from iil_jax.data import replay
+
+
+def parse_args() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--agents", default="qc_fql,sac", help="comma list: qc_fql, sac")
+    parser.add_argument("--modes", default="learner,replay", help="comma list: learner, replay")
+    parser.add_argument("--batch", type=int, default=256, help="batch size per update")
+    parser.add_argument("--iters", type=int, default=200, help="updates per timed scan")
+    parser.add_argument("--repeats", type=int, default=3, help="timed calls after warm-up")
+    parser.add_argument("--obs-dim", type=int, default=40, help="state observation size")
+    parser.add_argument("--act-dim", type=int, default=7, help="action size")
+    parser.add_argument("--horizon", type=int, default=10, help="QC-FQL chunk length h")
+    parser.add_argument("--num-envs", type=int, default=16, help="lockstep envs in the buffer")
+    parser.add_argument("--capacity", type=int, default=100_000, help="buffer transitions")
+    parser.add_argument("--seed", type=int, default=0)
+    return parser.parse_args()
+
+
+def random_buffer(key: jax.Array, args: argparse.Namespace) -> replay.ReplayBuffer:
+    """A full buffer of random transitions with occasional episode ends (~1 per 100 steps)."""
+    rows = args.capacity // args.num_envs
+    key_obs, key_act, key_rew, key_end, key_kind = jax.random.split(key, 5)
+    shape = (rows, args.num_envs)
+    obs = {"state": jax.random.normal(key_obs, (*shape, args.obs_dim))}
+    ends = jax.random.uniform(key_end, shape) < 0.01
+    success = jax.random.uniform(key_kind, shape) < 0.5  # half the ends are time-outs
+    history = {
+        "obs": obs,
+        "next_obs": obs,
+        "action": jax.random.uniform(key_act, (*shape, args.act_dim), minval=-1, maxval=1),
+        "reward": (jax.random.uniform(key_rew, shape) < 0.01).astype(jnp.float32),
+        "terminated": ends & success,
+        "truncated": ends & ~success,
+        "intervened": jnp.zeros(shape, bool),
+    }
+    buffer = replay.init(jax.tree.map(lambda x: x[0], history), args.capacity)
+    return jax.jit(replay.insert_sequence)(buffer, history)
+
+
+def make_agent(name: str, key: jax.Array, example_obs: Any, args: argparse.Namespace):
+    """Agent with the default (paper-sized) networks and its chunk length."""
+    if name == "qc_fql":
+        config = QCFQLConfig(horizon=args.horizon, batch_size=args.batch)
+        return QCFQLAgent.create(key, example_obs, args.act_dim, config), args.horizon
+    if name == "sac":
+        return SACAgent.create(key, example_obs, args.act_dim, SACConfig(batch_size=args.batch)), 1
+    raise ValueError(f"unknown agent {name!r}; valid: qc_fql, sac")
+
+
+def build_run(mode: str, horizon: int, args: argparse.Namespace) -> Callable:
+    """A jitted ``run(agent, buffer, key) -> (agent, last_info)`` doing ``args.iters`` scanned
+    updates. The buffer is an argument, not a closure, so it is not baked into the program."""
+
+    def run(agent: Any, buffer: replay.ReplayBuffer, key: jax.Array) -> tuple[Any, dict]:
+        key_fixed, key_steps = jax.random.split(key)
+        fixed = replay.sample_chunks(buffer, key_fixed, args.batch, horizon, 0.99)
+
+        def step(agent: Any, step_key: jax.Array) -> tuple[Any, dict[str, jax.Array]]:
+            if mode == "learner":
+                batch = fixed
+            else:
+                batch = replay.sample_chunks(buffer, step_key, args.batch, horizon, 0.99)
+            return agent.update(batch)
+
+        agent, infos = jax.lax.scan(step, agent, jax.random.split(key_steps, args.iters))
+        return agent, jax.tree.map(lambda x: x[-1], infos)
+
+    # Donation lets XLA update the agent in place on accelerators; CPU ignores it noisily.
+    donate = (0,) if jax.default_backend() != "cpu" else ()
+    return jax.jit(run, donate_argnums=donate)
+
+
+def time_calls(
+    run: Callable, agent: Any, buffer: replay.ReplayBuffer, key: jax.Array, repeats: int
+) -> tuple[float, list[float]]:
+    """Warm up (compile + one run), then time ``repeats`` calls: (warm-up s, [call s])."""
+    start = time.perf_counter()
+    agent, info = jax.block_until_ready(run(agent, buffer, key))
+    warmup = time.perf_counter() - start
+    if not all(bool(jnp.isfinite(v)) for v in jax.tree.leaves(info)):
+        raise FloatingPointError(f"non-finite metrics after warm-up: {info}")
+    times = []
+    for i in range(repeats):
+        key_run = jax.random.fold_in(key, i + 1)
+        start = time.perf_counter()
+        agent, info = jax.block_until_ready(run(agent, buffer, key_run))
+        times.append(time.perf_counter() - start)
+    return warmup, times
+
+
+def main() -> None:
+    args = parse_args()
+    device = jax.devices()[0]
+    print(f"device: {device.platform} {device.device_kind} | jax {jax.__version__}")
+    print(
+        f"batch {args.batch} | obs dim {args.obs_dim} | act dim {args.act_dim} | "
+        f"{args.iters} updates per scan | {args.repeats} timed repeats"
+    )
+    key_buffer, key_agent, key_run = jax.random.split(jax.random.key(args.seed), 3)
+    buffer = random_buffer(key_buffer, args)
+    example_obs = {"state": jnp.zeros((1, args.obs_dim))}
+    header = (
+        f"{'agent':<8} {'h':>3} {'mode':<8} {'updates/s':>10} {'ms/update':>10} {'warmup s':>9}"
+    )
+    print(header)
+    print("-" * len(header))
+    for name in args.agents.split(","):
+        for mode in args.modes.split(","):
+            if mode not in ("learner", "replay"):
+                raise ValueError(f"unknown mode {mode!r}; valid: learner, replay")
+            agent, horizon = make_agent(name, key_agent, example_obs, args)
+            run = build_run(mode, horizon, args)
+            warmup, times = time_calls(run, agent, buffer, key_run, args.repeats)
+            per_call = statistics.median(times)
+            rate = args.iters / per_call
+            print(
+                f"{name:<8} {horizon:>3} {mode:<8} {rate:>10.1f} "
+                f"{1e3 * per_call / args.iters:>10.2f} {warmup:>9.1f}"
+            )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,281 @@
+"""QC-FQL: chunked TD target vs a Python loop, Euler sampler, stop-gradients, learning, tracing."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from iil_jax.agents.networks import EncoderConfig
+from iil_jax.agents.qc_fql import QCFQLAgent, QCFQLConfig
+from iil_jax.data import replay
+from tests.test_replay import fill, make_history, reference_chunk
+
+ACT_DIM = 2  # make_history stores 2-d actions
+
+
+def tiny_config(**overrides) -> QCFQLConfig:
+    base = dict(horizon=3, flow_steps=5, actor_hidden_dims=(32, 32), critic_hidden_dims=(32, 32))
+    return QCFQLConfig(**{**base, **overrides})
+
+
+@pytest.fixture(scope="module")
+def buffer_and_history():
+    history = make_history(num_envs=4, steps=40, seed=7)
+    return fill(history, 4 * 24), history
+
+
+def sample(buffer, key, n, horizon, gamma=0.99):
+    """A chunk batch with observations and actions rescaled to network-friendly ranges (the
+    test history stores raw time / episode counters in them)."""
+    batch = jax.jit(replay.sample_chunks, static_argnums=(2, 3, 4))(buffer, key, n, horizon, gamma)
+    scale = lambda x: jnp.tanh(x / 20.0)
+    batch["actions"] = scale(batch["actions"])
+    batch["observations"] = jax.tree.map(scale, batch["observations"])
+    batch["next_observations"] = jax.tree.map(scale, batch["next_observations"])
+    return batch
+
+
+def test_config_validation_names_the_field():
+    for field, value in [
+        ("horizon", 0), ("flow_steps", 0), ("q_agg", "max"), ("discount", 1.5), ("tau", 0.0),
+        ("alpha", -1.0), ("num_critics", 0), ("actor_hidden_dims", (0,)), ("activation", "nope"),
+        ("learning_rate", 0.0), ("augment_pad", -1),
+    ]:  # fmt: skip
+        with pytest.raises(ValueError, match=field):
+            tiny_config(**{field: value}).validate()
+    with pytest.raises(ValueError, match=r"encoder\.stage_widths"):
+        tiny_config(encoder=EncoderConfig(stage_widths=(3,))).validate()
+    QCFQLConfig().validate()
+
+
+def test_chunked_target_matches_python_loop(buffer_and_history):
+    buffer, history = buffer_and_history
+    horizon, sampler_gamma = 4, 0.5  # the agent must use its own discount, not the sampler's
+    config = tiny_config(horizon=horizon, discount=0.9, num_critics=3, q_agg="min")
+    steps, rows, num_envs = history["reward"].shape[0], buffer.rows, buffer.num_envs
+    ages, envs = (a.ravel() for a in np.meshgrid(np.arange(rows), np.arange(num_envs)))
+    gather = jax.jit(replay.gather_chunks, static_argnums=(3, 4))
+    batch = gather(buffer, jnp.asarray(ages), jnp.asarray(envs), horizon, sampler_gamma)
+    agent = QCFQLAgent.create(jax.random.key(0), batch["observations"], ACT_DIM, config)
+    # A target network distinct from the online critic, to catch a swapped argument.
+    target_params = jax.tree.map(lambda x: x + 0.1, agent.params["critic"])
+    next_actions = jax.random.uniform(
+        jax.random.key(1), (ages.size, horizon * ACT_DIM), minval=-1, maxval=1
+    )
+    target, weight = agent.critic_target(target_params, batch, next_actions)
+    kept = 0
+    critic_apply = jax.jit(agent.critic_net.apply)  # one compile, not one per sample
+    for n, (age, env) in enumerate(zip(ages, envs, strict=True)):
+        t = steps - 1 - age
+        ref = reference_chunk(history, env, t, horizon, sampler_gamma, rows, buffer.final_capacity)
+        expected_weight = ref["valid"][-1] * ref["next_valid"]
+        assert float(weight[n]) == expected_weight
+        if not expected_weight:
+            continue
+        kept += 1
+        ret = sum(0.9**k * ref["rewards"][k] for k in range(horizon))
+        expected = ret
+        if ref["masks"][-1]:  # no success inside the chunk: bootstrap (time-outs included)
+            next_obs = {"state": jnp.asarray(ref["next_obs"])[None]}
+            qs = critic_apply({"params": target_params}, next_obs, next_actions[n][None])
+            expected += 0.9**horizon * float(jnp.min(qs))
+        np.testing.assert_allclose(float(target[n]), expected, rtol=1e-5, atol=1e-5)
+    assert 0 < kept < ages.size  # some chunks are weighted out, some kept
+    assert bool(jnp.all(jnp.isfinite(target)))
+
+
+def test_euler_sampler_matches_python_loop(buffer_and_history):
+    buffer, _ = buffer_and_history
+    batch = sample(buffer, jax.random.key(0), 8, 3)
+    agent = QCFQLAgent.create(jax.random.key(1), batch["observations"], ACT_DIM, tiny_config())
+    noise = 2.0 * jax.random.normal(jax.random.key(2), (8, agent.chunk_dim))
+    out = jax.jit(agent.euler_sample)(agent.params["flow"], batch["observations"], noise)
+    x, steps = np.asarray(noise), agent.config.flow_steps
+    velocity = jax.jit(agent.flow_net.apply)  # the plain __call__: encoder + MLP every step
+    for i in range(steps):
+        t = np.full((8, 1), i / steps, np.float32)
+        v = velocity({"params": agent.params["flow"]}, batch["observations"], x, t)
+        x = x + np.asarray(v) / steps
+    np.testing.assert_allclose(out, np.clip(x, -1, 1), rtol=1e-5, atol=1e-5)
+    assert float(jnp.max(jnp.abs(out))) <= 1.0
+    key = jax.random.key(3)
+    teacher = jax.jit(lambda a, o, k: a.sample_teacher(o, k))(agent, batch["observations"], key)
+    np.testing.assert_allclose(
+        teacher,
+        jax.jit(agent.euler_sample)(
+            agent.params["flow"],
+            batch["observations"],
+            jax.random.normal(key, (8, agent.chunk_dim)),
+        ),
+        rtol=1e-6,
+        atol=1e-6,
+    )
+
+
+def _is_zero(tree) -> bool:
+    return all(bool(jnp.all(g == 0)) for g in jax.tree.leaves(tree))
+
+
+def test_stop_gradients_are_exact(buffer_and_history):
+    buffer, _ = buffer_and_history
+    batch = sample(buffer, jax.random.key(0), 16, 3)
+    agent = QCFQLAgent.create(jax.random.key(1), batch["observations"], ACT_DIM, tiny_config())
+    # Move the target away from the critic so the TD error is non-trivial.
+    agent = agent.replace(target_critic=jax.tree.map(lambda x: 1.1 * x, agent.target_critic))
+    key = jax.random.key(2)
+
+    @jax.jit
+    def all_grads(params):
+        terms = ("q", "distill", "critic", "flow")
+        return {
+            t: jax.grad(lambda p, t=t: agent.loss_terms(p, batch, key)[0][t])(params) for t in terms
+        }
+
+    grads = all_grads(agent.params)
+    q_grads = grads["q"]
+    assert _is_zero(q_grads["critic"]), "actor's -Q must not train the critic"
+    assert _is_zero(q_grads["flow"])
+    assert not _is_zero(q_grads["actor"])
+    distill_grads = grads["distill"]
+    assert _is_zero(distill_grads["flow"]), "the teacher target must be stop-gradient"
+    assert _is_zero(distill_grads["critic"])
+    assert not _is_zero(distill_grads["actor"])
+    critic_grads = grads["critic"]
+    assert _is_zero(critic_grads["actor"]), "the TD target must not train the student"
+    assert _is_zero(critic_grads["flow"])
+    assert not _is_zero(critic_grads["critic"])
+    flow_grads = grads["flow"]
+    assert _is_zero(flow_grads["actor"]) and _is_zero(flow_grads["critic"])
+    assert not _is_zero(flow_grads["flow"])
+
+
+def test_updates_reduce_losses_and_trace_once(buffer_and_history):
+    buffer, _ = buffer_and_history
+    batch = sample(buffer, jax.random.key(0), 32, 3)
+    agent = QCFQLAgent.create(jax.random.key(1), batch["observations"], ACT_DIM, tiny_config())
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def update(agent, batch):
+        return agent.update(batch)
+
+    history = []
+    for _ in range(300):
+        agent, info = update(agent, batch)
+        history.append(info)
+    history = jax.tree.map(lambda *xs: np.stack(xs), *history)
+    chex.assert_tree_all_finite(history)
+    chex.assert_tree_all_finite((agent.params, agent.target_critic, agent.opt_state))
+    ratios = {"critic/loss": 0.8, "actor/flow_loss": 0.7, "actor/distill_loss": 0.5}
+    ratios["actor/data_mse"] = 0.85  # the student imitates the data, though Q pulls it away
+    for name, ratio in ratios.items():
+        first, last = history[name][:10].mean(), history[name][-20:].mean()
+        assert last < ratio * first, (name, first, last)
+    # The student climbs the critic: Q of its own chunks ends above Q of the data chunks.
+    assert history["actor/q_mean"][-20:].mean() > history["critic/q_mean"][-20:].mean()
+    assert int(agent.step) == 300
+    actions = agent.sample_actions(batch["observations"], jax.random.key(2))
+    assert actions.shape == (32, 3 * ACT_DIM) and float(jnp.max(jnp.abs(actions))) <= 1.0
+
+
+def test_scan_of_updates_equals_sequential_updates(buffer_and_history):
+    buffer, _ = buffer_and_history
+    batches = jax.vmap(lambda k: sample(buffer, k, 8, 3))(jax.random.split(jax.random.key(0), 4))
+    first = jax.tree.map(lambda x: x[0], batches)
+    agent = QCFQLAgent.create(jax.random.key(1), first["observations"], ACT_DIM, tiny_config())
+    scanned, infos = jax.jit(lambda a, b: jax.lax.scan(lambda c, x: c.update(x), a, b))(
+        agent, batches
+    )
+    sequential = agent
+    update = jax.jit(lambda a, b: a.update(b))
+    for i in range(4):
+        sequential, _ = update(sequential, jax.tree.map(lambda x, i=i: x[i], batches))
+    chex.assert_trees_all_close(scanned.params, sequential.params, rtol=1e-4, atol=1e-5)
+    assert infos["critic/loss"].shape == (4,)
+
+
+def test_one_step_td_ablation_and_normalised_q(buffer_and_history):
+    buffer, _ = buffer_and_history
+    batch = sample(buffer, jax.random.key(0), 16, 1)
+    config = tiny_config(horizon=1, normalize_q_loss=True, q_agg="min")
+    agent = QCFQLAgent.create(jax.random.key(1), batch["observations"], ACT_DIM, config)
+    agent, info = jax.jit(lambda a, b: a.update(b))(agent, batch)
+    assert agent.sample_actions(batch["observations"], jax.random.key(2)).shape == (16, ACT_DIM)
+    # -Q / mean|Q|: bounded by 1 in magnitude whatever the scale of the rewards.
+    np.testing.assert_allclose(
+        info["actor/q_loss"], -info["actor/q_mean"] * info["actor/q_scale"], rtol=1e-5
+    )
+    assert abs(float(info["actor/q_loss"])) <= 1.0 + 1e-6
+    assert float(info["actor/q_scale"]) != 1.0
+
+
+def test_rejects_batches_of_another_horizon(buffer_and_history):
+    buffer, _ = buffer_and_history
+    batch = sample(buffer, jax.random.key(0), 8, 2)
+    agent = QCFQLAgent.create(jax.random.key(1), batch["observations"], ACT_DIM, tiny_config())
+    with pytest.raises(ValueError, match="horizon=3"):
+        agent.update(batch)
+
+
+def test_pretrain_leaves_the_critic_alone(buffer_and_history):
+    buffer, _ = buffer_and_history
+    batch = sample(buffer, jax.random.key(0), 16, 3)
+    agent = QCFQLAgent.create(jax.random.key(1), batch["observations"], ACT_DIM, tiny_config())
+    trained, info = jax.jit(lambda a, b: a.pretrain(b))(agent, batch)
+    chex.assert_trees_all_equal(trained.params["critic"], agent.params["critic"])
+    chex.assert_trees_all_equal(trained.target_critic, agent.target_critic)
+    chex.assert_trees_all_equal(trained.opt_state["critic"], agent.opt_state["critic"])
+    assert not np.allclose(
+        jax.tree.leaves(trained.params["flow"])[0], jax.tree.leaves(agent.params["flow"])[0]
+    )
+    assert set(info) >= {"actor/flow_loss", "actor/distill_loss", "actor/loss"}
+    assert trained.bc_update.__func__ is QCFQLAgent.pretrain
+
+
+@pytest.mark.slow  # ~30 s on 2 CPU cores: three conv encoders to compile, forward and backward
+def test_pixel_observations_update():
+    """Dict pixel observations through the whole update: uint8 cameras from the buffer, random
+    crop, shared-backbone encoders in teacher, student and critic."""
+    num_envs, size = 2, 16
+    encoder = EncoderConfig(
+        stem_width=4, stage_widths=(4,), norm_groups=2, spatial_features=2,
+        bottleneck_dim=8, fusion_dims=(16,),
+    )  # fmt: skip
+    rng = np.random.default_rng(0)
+    steps = 12
+    obs = {
+        "proprio": rng.normal(size=(steps, num_envs, 18)).astype(np.float32),
+        "wrist": rng.integers(0, 256, (steps, num_envs, size, size, 3), dtype=np.uint8),
+        "side": rng.integers(0, 256, (steps, num_envs, size, size, 3), dtype=np.uint8),
+    }
+    history = {
+        "obs": obs,
+        "next_obs": obs,
+        "action": rng.uniform(-1, 1, (steps, num_envs, 7)).astype(np.float32),
+        "reward": np.zeros((steps, num_envs), np.float32),
+        "terminated": np.zeros((steps, num_envs), bool),
+        "truncated": np.arange(steps)[:, None].repeat(num_envs, 1) == 5,
+        "intervened": np.zeros((steps, num_envs), bool),
+    }
+    buffer = replay.insert_sequence(
+        replay.init(jax.tree.map(lambda x: x[0], history), num_envs * 16), history
+    )
+    batch = jax.jit(replay.sample_chunks, static_argnums=(2, 3, 4))(
+        buffer, jax.random.key(0), 4, 2, 0.99
+    )
+    assert batch["observations"]["wrist"].dtype == jnp.uint8
+    config = tiny_config(horizon=2, flow_steps=2, encoder=encoder)
+    agent = QCFQLAgent.create(jax.random.key(1), batch["observations"], 7, config)
+    assert "pixels" in agent.params["critic"]["obs_encoder"]
+
+    @jax.jit
+    def update_and_act(agent, batch, key):
+        agent, info = agent.update(batch)
+        return agent, info, agent.sample_actions(batch["observations"], key)
+
+    agent, info, actions = update_and_act(agent, batch, jax.random.key(2))
+    chex.assert_tree_all_finite((agent.params, info))
+    assert actions.shape == (4, 14)
