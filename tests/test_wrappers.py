@@ -49,20 +49,20 @@ def test_randomisation_varies_per_world(batch_env, jit_batch):
 
 def test_long_random_rollout_stays_finite_and_resets(batch_env, jit_batch):
     """600 control steps (a full horizon) of random actions over two worlds."""
-    reset, _, roll, _ = jit_batch
+    reset, _, step = jit_batch
     state = reset(jax.random.key(2))
-    key = jax.random.key(3)
-    actions = jax.random.uniform(key, (600, 2, 7), minval=-1.0, maxval=1.0)
+    actions = jax.random.uniform(jax.random.key(3), (600, 2, 7), minval=-1.0, maxval=1.0)
     actions = actions.at[..., 6].set(jnp.where(actions[..., 6] > -0.6, 1.0, -1.0))
-    final, out = roll(state, actions)
-    chex.assert_tree_all_finite((final.obs, out))
-    done = np.asarray(out["done"])
+    out = []
+    for a in actions:  # a test may loop in Python: the compiled step is what is under test
+        state = step(state, a)
+        out.append(jax.tree.map(np.asarray, (state.obs, state.reward, state.done, state.info)))
+    obs, reward, done, info = jax.tree.map(lambda *x: np.stack(x), *out)
+    chex.assert_tree_all_finite((obs, reward, info["terminal_obs"], state.data.qpos))
     assert done.sum() >= 1  # drops, timeouts: worlds did finish and restart
-    np.testing.assert_array_equal(
-        done, np.asarray(out["terminated"]) + np.asarray(out["truncated"])
-    )
-    assert np.all(np.asarray(final.info["step"]) < 600)
-    assert np.all(np.asarray(out["reward"]) == np.asarray(out["success"]))
+    np.testing.assert_array_equal(done, info["terminated"] + info["truncated"])
+    assert np.all(np.asarray(state.info["step"]) < 600)
+    np.testing.assert_array_equal(reward, info["success"])
 
 
 def test_auto_reset_after_success_keeps_terminal_obs(batch_env, jit_batch):

@@ -65,6 +65,7 @@ class EnvConfig:
     drop_height: float = 0.1  # m below the seat: the panel has fallen (terminal failure)
     max_qvel: float = 100.0  # rad/s or m/s: beyond this (or non-finite) a world has diverged
     workspace: float = 0.12  # m: targets are kept within this box around the staging pose
+    warp_contacts_per_world: int = 40  # impl=warp buffer: up to 8 box-box contacts x 5 surfaces
 
     @property
     def n_substeps(self) -> int:
@@ -161,9 +162,21 @@ class WindowInsertionEnv:
         self._template = mjx.make_data(self.smooth_model)
         if cfg.impl == "jax":
             self.step_model = self.smooth_model
+            self._step_template = self._template
         else:
-            self.step_model = mjx.put_model(self.mj_model, impl=cfg.impl)
-        self._step_template = mjx.make_data(self.step_model)
+            # MuJoCo Warp's line search stops at ls_iterations and warns; 50 lets it converge in
+            # contact (measured), and costs nothing where it converges sooner
+            warp_model = scene.build_spec(cfg.scene).compile()
+            warp_model.opt.ls_iterations = max(cfg.scene.ls_iterations, 50)
+            self.step_model = mjx.put_model(warp_model, impl=cfg.impl)
+            # Warp preallocates contacts for all worlds together and constraint rows per world
+            per_world = cfg.warp_contacts_per_world
+            self._step_template = mjx.make_data(
+                warp_model,
+                impl=cfg.impl,
+                naconmax=cfg.num_envs * per_world,
+                njmax=4 * per_world + 6 * self.mj_model.neq,  # pyramid rows + the suction weld
+            )
         # the JAX-impl substep mirrors mjx.step for the semi-implicit Euler integrator
         assert self.mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
         self._base_friction = jnp.asarray(self.mj_model.geom_friction)
@@ -332,7 +345,7 @@ class WindowInsertionEnv:
         diverged = ~finite | (jnp.max(jnp.abs(jnp.nan_to_num(new_data.qvel))) > c.max_qvel)
         # a diverged world keeps its last finite state (then the batch wrapper resets it), so no
         # NaN ever reaches an observation, a reward or the replay buffer
-        new_data = jax.tree.map(lambda a, b: jnp.where(diverged, a, b), data, new_data)
+        new_data = _where_data(diverged, data, new_data)
         new_dyn = osc.arm_dynamics(
             self.smooth_model, self._template, info, new_data.qpos, new_data.qvel
         )
@@ -497,6 +510,28 @@ def contact_summary(data: mjx.Data, info: scene.SceneInfo) -> tuple[jax.Array, j
     surface_force = jnp.sum(jnp.where(on_surface, impl.efc__force[:, None], 0.0), axis=0)
     dist = jnp.where(is_contact, impl.contact__dist[cid], 0.0)
     return surface_force, jnp.maximum(0.0, -jnp.min(dist))
+
+
+def _where_data(pred: jax.Array, a: mjx.Data, b: mjx.Data) -> mjx.Data:
+    """Per-world `where(pred, a, b)` over Data. Warp keeps some buffers (contacts) shared by all
+    worlds and outside vmap; they are per-step scratch, so `b`'s are kept as they are."""
+    if hasattr(a._impl, "contact"):  # JAX impl: every field is per world
+        return jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
+    from mujoco.mjx.warp.types import DATA_NON_VMAP
+
+    pick = lambda x, y: jnp.where(pred, x, y)
+    impl = {
+        f.name: getattr(b._impl, f.name)
+        if f.name in DATA_NON_VMAP
+        else jax.tree.map(pick, getattr(a._impl, f.name), getattr(b._impl, f.name))
+        for f in dataclasses.fields(b._impl)
+    }
+    public = {
+        f.name: jax.tree.map(pick, getattr(a, f.name), getattr(b, f.name))
+        for f in dataclasses.fields(b)
+        if f.name != "_impl"
+    }
+    return b.replace(**public, _impl=b._impl.replace(**impl))
 
 
 def make_mj_data(env: WindowInsertionEnv, state: State) -> mujoco.MjData:

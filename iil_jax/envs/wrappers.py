@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import jax
+import jax.numpy as jnp
 
 from iil_jax.envs.window_insertion import InitialCondition, State, WindowInsertionEnv
 
@@ -51,21 +52,38 @@ class BatchEnv:
 
     def step(self, state: State, action: jax.Array) -> State:
         """Steps (num_envs,) worlds with actions (num_envs, 7), resetting finished ones."""
-        return self._batched(self._step_one, state, action)
+        if self.batch_mode == "map":
+            # one world at a time: the reset is a real branch, taken only by finished worlds
+            def one(s, a):
+                nxt = self._step_world(s, a)
+                return jax.lax.cond(nxt.done > 0, self._fresh, lambda x: x, nxt)
 
-    def _step_one(self, state: State, action: jax.Array) -> State:
+            return self._batched(one, state, action)
+        # vmapped: every world computes a fresh start, finished ones take it. The select runs
+        # outside vmap because Warp keeps its contact arrays shared by all worlds (not per world).
+        nxt = jax.vmap(self._step_world)(state, action)
+        fresh = jax.vmap(self._fresh)(nxt)
+        done = nxt.done > 0
+
+        def select(a, b):
+            if a.ndim == 0 or a.shape[0] != self.num_envs:  # Warp's shared buffers: scratch
+                return b
+            return jnp.where(done.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+
+        return jax.tree.map(select, fresh, nxt)
+
+    def _step_world(self, state: State, action: jax.Array) -> State:
         nxt = self.env.step(state, action)
-        key_reset, key_next = jax.random.split(nxt.info["rng"])
-        nxt = nxt.replace(info={**nxt.info, "rng": key_next, "terminal_obs": nxt.obs})
+        return nxt.replace(info={**nxt.info, "terminal_obs": nxt.obs})
 
-        def fresh(s: State) -> State:
-            new = _with_terminal_obs(self.env.reset(key_reset))
-            keep = ("terminated", "truncated", "diverged", "success", "terminal_obs")
-            info = {**new.info, **{k: s.info[k] for k in keep}}
-            # reward, done and metrics describe the step that ended; state and obs restart
-            return new.replace(reward=s.reward, done=s.done, metrics=s.metrics, info=info)
-
-        return jax.lax.cond(nxt.done > 0, fresh, lambda s: s, nxt)
+    def _fresh(self, s: State) -> State:
+        """A new episode from the world's own key; reward, done, metrics and end flags stay those
+        of the step that just ended."""
+        key_reset, _ = jax.random.split(s.info["rng"])
+        new = _with_terminal_obs(self.env.reset(key_reset))
+        keep = ("terminated", "truncated", "diverged", "success", "terminal_obs")
+        info = {**new.info, **{k: s.info[k] for k in keep}}
+        return new.replace(reward=s.reward, done=s.done, metrics=s.metrics, info=info)
 
 
 def _with_terminal_obs(state: State) -> State:
