@@ -95,8 +95,9 @@ def build_run(mode: str, horizon: int, args: argparse.Namespace) -> Callable:
         return agent, jax.tree.map(lambda x: x[-1], infos)
 
     # Donation lets XLA update the agent in place on accelerators; CPU ignores it noisily.
-    donate = (0,) if jax.default_backend() != "cpu" else ()
-    return jax.jit(run, donate_argnums=donate)
+    # no donation: a fresh agent's target critic aliases its critic's buffers (Polyak starts
+    # from a copy only after the first update), and XLA refuses to donate one buffer twice
+    return jax.jit(run)
 
 
 def time_calls(

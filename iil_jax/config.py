@@ -76,9 +76,7 @@ def from_dict(cls: type, values: dict[str, Any], path: str = "") -> Any:
     unknown = sorted(set(values) - set(types_))
     if unknown:
         where = f"{path}." if path else ""
-        raise ConfigError(
-            f"unknown key {where}{unknown[0]} (valid: {', '.join(sorted(types_))})"
-        )
+        raise ConfigError(f"unknown key {where}{unknown[0]} (valid: {', '.join(sorted(types_))})")
     kwargs = {k: _coerce(v, types_[k], f"{path}.{k}" if path else k) for k, v in values.items()}
     return cls(**kwargs)
 
@@ -149,3 +147,104 @@ def validate_tree(cfg: Any, path: str = "") -> None:
             if path and msg.split("=")[0].split(" ")[0].split(":")[0] in names:
                 msg = path + msg
             raise ConfigError(msg) from e
+
+
+# ----------------------------------------------------------------------------- the schema
+# Imported late so that `iil_jax.config`'s loader stays usable without the heavy modules.
+from iil_jax.agents import FlowBCConfig, QCFQLConfig, SACConfig  # noqa: E402
+from iil_jax.envs.window_insertion import EnvConfig  # noqa: E402
+from iil_jax.installer.predicates import InstallerConfig  # noqa: E402
+
+# Table 2 of the paper: each method is an agent kind plus protocol switches.
+METHODS: dict[str, dict[str, Any]] = {
+    "bc": {"agent": "flow_bc", "online": False, "interventions": False},
+    "hil_serl": {"agent": "sac", "online": True, "interventions": True},
+    "fql_h1": {"agent": "qc_fql", "online": True, "interventions": True, "horizon": 1},
+    "qc_fql_no_interv": {"agent": "qc_fql", "online": True, "interventions": False},
+    "qc_fql": {"agent": "qc_fql", "online": True, "interventions": True},
+}
+AGENT_CONFIGS: dict[str, type] = {"qc_fql": QCFQLConfig, "sac": SACConfig, "flow_bc": FlowBCConfig}
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """The three-stage protocol (paper Sec. 3.2) and the run's bookkeeping."""
+
+    method: str = "qc_fql"  # one of METHODS (Table 2)
+    seed: int = 0  # one seed; see `seeds` for a vmapped sweep
+    num_demos: int = 20  # Stage I: successful expert episodes kept as demonstrations
+    bc_steps: int = 2000  # Stage I: behaviour-cloning updates on the demonstrations
+    warmup_steps: int = 2000  # Stage II: env steps (all worlds) that fill the buffer, no update
+    online_steps: int = 100_000  # Stage III: env steps (all worlds) of online learning
+    steps_per_epoch: int = 20  # control steps per world in one jitted collection epoch
+    updates_per_epoch: int = 20  # gradient updates after each epoch (UTD = this / num_envs*steps)
+    buffer_capacity: int = 200_000  # online transitions kept (all worlds together)
+    eval_every: int = 10  # epochs between evaluations (0: only at the end)
+    eval_episodes: int = 32  # held-out episodes per evaluation
+    eval_seed: int = 1_000_003  # evaluation key, distinct from every training key
+    checkpoint_every: int = 10  # epochs between checkpoints (0: only at the end)
+    run_dir: str = "runs"  # outputs go to run_dir/<method>-seed<seed>-<time>
+
+    def validate(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method={self.method!r}; allowed: {', '.join(METHODS)}")
+        positive = ("num_demos", "steps_per_epoch", "buffer_capacity", "eval_episodes")
+        for key in positive:
+            if getattr(self, key) < 1:
+                raise ValueError(f"{key} must be >= 1, got {getattr(self, key)!r}")
+        for key in (
+            "bc_steps",
+            "warmup_steps",
+            "online_steps",
+            "updates_per_epoch",
+            "eval_every",
+            "checkpoint_every",
+        ):
+            if getattr(self, key) < 0:
+                raise ValueError(f"{key} must be >= 0, got {getattr(self, key)!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Everything a run needs. `agent` is the config of METHODS[train.method]['agent']."""
+
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    installer: InstallerConfig = dataclasses.field(default_factory=InstallerConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+    agent: Any = dataclasses.field(default_factory=QCFQLConfig)
+
+    @property
+    def method(self) -> dict[str, Any]:
+        return METHODS[self.train.method]
+
+
+def build_config(values: dict[str, Any]) -> Config:
+    """Config from a nested mapping (a YAML file merged with overrides), fully validated."""
+    values = dict(values)
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(Config)})
+    if unknown:
+        raise ConfigError(f"unknown key {unknown[0]} (valid: agent, env, installer, train)")
+    train = from_dict(TrainConfig, values.get("train", {}), "train")
+    validate_tree(train, "train.")
+    method = METHODS[train.method]
+    agent_values = dict(values.get("agent", {}))
+    if "horizon" in method and "horizon" not in agent_values:
+        agent_values["horizon"] = method["horizon"]
+    agent = from_dict(AGENT_CONFIGS[method["agent"]], agent_values, "agent")
+    cfg = Config(
+        env=from_dict(EnvConfig, values.get("env", {}), "env"),
+        installer=from_dict(InstallerConfig, values.get("installer", {}), "installer"),
+        train=train,
+        agent=agent,
+    )
+    for name in ("env", "installer", "agent"):
+        validate_tree(getattr(cfg, name), f"{name}.")
+    if "horizon" in method and getattr(cfg.agent, "horizon", None) != method["horizon"]:
+        raise ConfigError(f"agent.horizon must be {method['horizon']} for {train.method}")
+    return cfg
+
+
+def load_config(path: str | Path | None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """configs/<method>.yaml (or the embedded default when None) plus KEY=VALUE overrides."""
+    values = load_yaml(path) if path is not None else {}
+    return build_config(merge(values, parse_overrides(list(overrides))))
