@@ -32,7 +32,7 @@ from iil_jax import config as config_lib
 from iil_jax.agents import FlowBCAgent, QCFQLAgent, SACAgent
 from iil_jax.data import replay
 from iil_jax.envs import ACTION_DIM, BatchEnv, WindowInsertionEnv
-from iil_jax.envs.window_insertion import State
+from iil_jax.installer import sharing
 from iil_jax.installer.expert import Installer
 from iil_jax.installer.rollouts import expert_rollout, init_carry
 from iil_jax.outputs import RunLogger
@@ -56,15 +56,11 @@ def discount(cfg: config_lib.Config) -> float:
 
 @struct.dataclass
 class Collector:
-    """What a collection epoch carries between steps (all leaves batched over worlds)."""
+    """What collection epochs carry: the control-sharing state (which holds the batched env
+    state) and each world's queue of open-loop action chunks."""
 
-    env_state: State
-    chunk: jax.Array  # (B, h * 7) the agent's current action chunk
-    chunk_index: jax.Array  # (B,) next step of the chunk to execute
-    replan: jax.Array  # (B,) the agent must draw a new chunk (episode start, control returned)
-    share: Any  # the installer's control-sharing state
-    episode_return: jax.Array  # (B,) running sums, reported when an episode ends
-    episode_takeover: jax.Array  # (B,) installer steps in the running episode
+    share: sharing.SharingState
+    queue: sharing.ChunkQueue
 
 
 def make_train(cfg: config_lib.Config):
@@ -75,45 +71,27 @@ def make_train(cfg: config_lib.Config):
     h = chunk_horizon(cfg)
     gamma = discount(cfg)
     batch_size = cfg.agent.batch_size if hasattr(cfg.agent, "batch_size") else 256
-    use_sharing = cfg.method["interventions"]
-    if use_sharing:
-        from iil_jax.installer import sharing
+    control = sharing.ControlSharing(installer, benv)
     agent_cls = AGENTS[cfg.method["agent"]]
 
-    def transition(state: State, action, nxt: State, intervened) -> dict:
-        return {
-            "obs": state.obs,
-            "action": action,
-            "reward": nxt.reward,
-            "terminated": nxt.info["terminated"] > 0,
-            # a diverged world's step is stored as a truncation of its last finite state
-            "truncated": nxt.info["truncated"] > 0,
-            "intervened": intervened,
-            "next_obs": nxt.info["terminal_obs"],
-        }
-
     def init(key: jax.Array):
-        key_env, key_agent, key_share = jax.random.split(key, 3)
-        env_state = benv.reset(key_env)
-        agent = agent_cls.create(key_agent, env_state.obs, ACTION_DIM, cfg.agent)
-        example = transition(
-            env_state,
-            jnp.zeros((benv.num_envs, ACTION_DIM)),
-            env_state,
-            jnp.zeros((benv.num_envs,), bool),
-        )
-        online = replay.init(example, cfg.train.buffer_capacity)
+        key_share, key_agent = jax.random.split(key)
+        # the installer watches from the start; it may take over only in Stage III epochs of
+        # methods with interventions (`collect`'s `share_on`)
+        share = control.reset(key_share, enabled=jnp.zeros((benv.num_envs,), bool))
+        agent = agent_cls.create(key_agent, share.env.obs, ACTION_DIM, cfg.agent)
         b = benv.num_envs
-        collector = Collector(
-            env_state=env_state,
-            chunk=jnp.zeros((b, h * ACTION_DIM)),
-            chunk_index=jnp.full((b,), h, jnp.int32),
-            replan=jnp.ones((b,), bool),
-            share=sharing.init(installer, env_state, key_share) if use_sharing else (),
-            episode_return=jnp.zeros((b,)),
-            episode_takeover=jnp.zeros((b,)),
-        )
-        return agent, online, collector
+        example = {
+            "obs": share.env.obs,
+            "action": jnp.zeros((b, ACTION_DIM)),
+            "reward": jnp.zeros(b),
+            "terminated": jnp.zeros(b, bool),
+            "truncated": jnp.zeros(b, bool),
+            "intervened": jnp.zeros(b, bool),
+            "next_obs": share.env.obs,
+        }
+        online = replay.init(example, cfg.train.buffer_capacity)
+        return agent, online, Collector(share=share, queue=sharing.ChunkQueue.empty(b, h))
 
     def demonstrations(key: jax.Array, steps: int):
         """Stage I data: the expert alone, `steps` lockstep steps, as a [T, B] transition set."""
@@ -125,60 +103,35 @@ def make_train(cfg: config_lib.Config):
         return {"transitions": trans, "success": rec["success"]}
 
     def collect(agent, buffer, collector: Collector, key: jax.Array, steps: int, share_on):
-        """`steps` lockstep control steps: agent chunks, installer takeover, buffer inserts.
+        """`steps` lockstep control steps: the agent's chunks, the installer's takeovers, inserts.
 
         `share_on` is traced (not static), so warm-up and online epochs share one program."""
+        share = collector.share.replace(
+            enabled=jnp.broadcast_to(share_on, collector.share.enabled.shape)
+        )
 
         def body(carry, key):
-            buf, c = carry
-            key_agent, key_share = jax.random.split(key)
-            state = c.env_state
-            need = c.replan | (c.chunk_index >= h)
-            fresh = agent.sample_actions(state.obs, key_agent)
-            chunk = jnp.where(need[:, None], fresh, c.chunk)
-            index = jnp.where(need, 0, c.chunk_index)
-            proposed = chunk.reshape(-1, h, ACTION_DIM)[jnp.arange(index.shape[0]), index]
-            if use_sharing:
-                action, intervened, returned, share, info = sharing.step(
-                    installer, c.share, state, proposed, key_share, share_on
-                )
-            else:
-                action, share = proposed, c.share
-                intervened = jnp.zeros(index.shape, bool)
-                returned = jnp.zeros(index.shape, bool)
-                info = {}
-            nxt = benv.step(state, action)
-            buf = replay.insert(buf, transition(state, action, nxt, intervened))
-            done = nxt.done > 0
-            if use_sharing:
-                share = sharing.on_reset(installer, share, nxt, done, key_share)
-            ep_ret = c.episode_return + nxt.reward
-            ep_take = c.episode_takeover + intervened
-            out = {
-                "done": done,
-                "success": nxt.info["success"],
-                "reward": nxt.reward,
-                "intervened": intervened,
-                "diverged": nxt.info["diverged"],
-                "episode_return": ep_ret,
-                "episode_takeover": ep_take,
-                **{k: v for k, v in info.items()},
+            buf, ss, queue = carry
+            fresh = agent.sample_actions(ss.env.obs, key).reshape(-1, h, ACTION_DIM)
+            # an interrupted chunk is dropped: the agent re-plans when control comes back
+            action, queue, _ = sharing.next_chunk_action(queue, fresh, ss.agent_must_replan)
+            ss, out = control.step(ss, action)
+            trans = out["transition"]
+            # the executed (installer's, where it drove) action is what is stored
+            buf = replay.insert(buf, trans)
+            rec = {
+                "done": out["done"],
+                "success": trans["terminated"] & (trans["reward"] > 0),
+                "reward": trans["reward"],
+                "intervened": trans["intervened"],
+                "diverged": ss.env.info["diverged"],
+                **out["metrics"],
             }
-            c = Collector(
-                env_state=nxt,
-                chunk=chunk,
-                chunk_index=index + 1,
-                # an interrupted chunk is dropped; the agent re-plans when control returns
-                replan=done | intervened | returned,
-                share=share,
-                episode_return=jnp.where(done, 0.0, ep_ret),
-                episode_takeover=jnp.where(done, 0.0, ep_take),
-            )
-            return (buf, c), out
+            return (buf, ss, queue), rec
 
         keys = jax.random.split(key, steps)
-        (buffer, collector), out = jax.lax.scan(body, (buffer, collector), keys)
-        return buffer, collector, out
+        (buffer, share, queue), out = jax.lax.scan(body, (buffer, share, collector.queue), keys)
+        return buffer, Collector(share=share, queue=queue), out
 
     def update(agent, offline, online, key: jax.Array, n: int, pretrain: bool):
         """`n` gradient steps: demos only (Stage I) or 50/50 offline/online (Stage III)."""
@@ -349,7 +302,8 @@ def run(cfg: config_lib.Config, logger: RunLogger) -> dict[str, Any]:
             agent, online, collector, key_c, tc.steps_per_epoch, jnp.asarray(False)
         )
         env_steps += b * tc.steps_per_epoch
-        logger.log_collect(env_steps, jax.device_get(out), cfg.env.control_dt, stage="warmup")
+        logger.log_collect(env_steps, jax.device_get(out), cfg.env.control_dt, stage="warmup",
+                           extra={"train/gradient_steps": int(agent.step)})
 
     # ---------------------------------------------------------------- Stage III
     epochs = math.ceil(tc.online_steps / (b * tc.steps_per_epoch))
@@ -367,6 +321,7 @@ def run(cfg: config_lib.Config, logger: RunLogger) -> dict[str, Any]:
         agent, info = phases["update"](agent, offline, online, key_u, tc.updates_per_epoch, False)
         env_steps += b * tc.steps_per_epoch
         info = jax.device_get(info)
+        info["train/gradient_steps"] = int(agent.step)
         info["time/env_steps_per_s"] = b * tc.steps_per_epoch / (time.perf_counter() - t0)
         logger.log_collect(
             env_steps,

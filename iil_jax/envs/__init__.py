@@ -11,7 +11,7 @@ from iil_jax.envs.window_insertion import (
     State,
     WindowInsertionEnv,
 )
-from iil_jax.envs.wrappers import BatchEnv, rollout
+from iil_jax.envs.wrappers import BatchEnv
 
 __all__ = [
     "ACTION_DIM",
@@ -25,5 +25,4 @@ __all__ = [
     "SceneConfig",
     "State",
     "WindowInsertionEnv",
-    "rollout",
 ]

@@ -88,19 +88,3 @@ class BatchEnv:
 
 def _with_terminal_obs(state: State) -> State:
     return state.replace(info={**state.info, "terminal_obs": state.obs})
-
-
-def rollout(
-    batch_env: BatchEnv, state: State, actions: jax.Array
-) -> tuple[State, dict[str, jax.Array]]:
-    """Steps a fixed action sequence (T, num_envs, 7) in one scan; returns the final state and the
-    stacked per-step reward, done, flags and metrics (each (T, num_envs))."""
-
-    def body(s, a):
-        s = batch_env.step(s, a)
-        out = {"reward": s.reward, "done": s.done, **s.metrics}
-        out.update({k: s.info[k] for k in ("terminated", "truncated", "diverged", "success")})
-        out["obs"] = s.obs
-        return s, out
-
-    return jax.lax.scan(body, state, actions)
