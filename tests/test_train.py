@@ -59,6 +59,7 @@ def test_main_rejects_a_bad_config_before_compiling(capsys):
     assert "env.horizon" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # ~5 min on 2 CPU cores: it compiles five MJX programs
 def test_tiny_end_to_end_run_writes_every_output(tmp_path):
     """The full method (QC-FQL + interventions) through all three stages on a tiny config."""
     code = train.main(["--no-compile-cache", "--set", *TINY, f"train.run_dir={tmp_path}"])
@@ -74,7 +75,8 @@ def test_tiny_end_to_end_run_writes_every_output(tmp_path):
         if r["stage"] == "warmup":
             assert r["train/gradient_steps"] == 30
     online = [r for r in rows if r["stage"] == "online"]
-    assert online[-1]["train/gradient_steps"] == 30 + 2 * 5
+    # Stage III: ceil(20 env steps / (2 worlds x 10 steps)) = 1 epoch of 5 updates
+    assert len(online) == 1 and online[-1]["train/gradient_steps"] == 30 + 5
     for r in rows:
         for k, v in r.items():
             if isinstance(v, float) and k not in ("train/success_rate", "eval/time_to_seat_s"):

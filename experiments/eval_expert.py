@@ -1,0 +1,157 @@
+"""Success rate and time to seat of the scripted installer alone, over the full randomisation.
+
+Every world runs its first episode (random initial condition: +-5 mm, +-5 deg, mu ~ U[0.4, 0.8]
+per buck surface) to its end within the 600-step horizon, in one jitted while loop over a
+BatchEnv. Reported: success rate (with a 95% Wilson interval), median / p90 time to seat,
+recoveries per episode, the split of pivot directions (multimodality), peak contact force, and
+the failure kinds. Run it for the perfect-aim expert (the default) and for the human-aim expert
+that records demonstrations (--aim human).
+
+Examples:
+  python experiments/eval_expert.py --episodes 16                         # CPU, ~2-4 min
+  python experiments/eval_expert.py --episodes 1000 --aim human --out eval_expert.json   # GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import platform
+import time
+
+import jax
+import numpy as np
+
+from iil_jax.envs import BatchEnv, EnvConfig, SceneConfig, WindowInsertionEnv
+from iil_jax.installer.expert import Installer
+from iil_jax.installer.predicates import HUMAN_AIM, InstallerConfig
+from iil_jax.installer.rollouts import evaluate_expert
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial rate."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def summarise(stats: dict, control_dt: float) -> dict:
+    """Host-side table from the per-world arrays of `evaluate_expert`."""
+    s = {k: np.asarray(v) for k, v in stats.items()}
+    n = len(s["success"])
+    ok = s["success"]
+    steps_ok = s["steps"][ok]
+    k = int(ok.sum())
+    lo, hi = wilson(k, n)
+    pivots = int(s["pivots_left"].sum() + s["pivots_right"].sum())
+    return {
+        "episodes": n,
+        "success_rate": k / n,
+        "success_ci95": [lo, hi],
+        "median_time_to_seat_s": float(np.median(steps_ok) * control_dt) if k else None,
+        "p90_time_to_seat_s": float(np.percentile(steps_ok, 90) * control_dt) if k else None,
+        "mean_steps": float(s["steps"].mean()),
+        "episodes_with_recovery": float((s["recoveries"] > 0).mean()),
+        "recoveries_per_episode": float(s["recoveries"].mean()),
+        "pivot_left_fraction": float(s["pivots_left"].sum() / pivots) if pivots else None,
+        "pivots": pivots,
+        "peak_force_median_N": float(np.median(s["peak_force"])),
+        "peak_force_max_N": float(s["peak_force"].max()),
+        "failures": {
+            "timeout": int((s["truncated"] & ~s["diverged"]).sum()),
+            "diverged": int(s["diverged"].sum()),
+            "dropped": int((s["terminated"] & ~ok).sum()),
+            "unfinished": int((~s["finished"]).sum()),
+        },
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--episodes", type=int, default=16, help="worlds, one episode each")
+    parser.add_argument("--aim", choices=("perfect", "human"), default="perfect")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--staging-gap",
+        type=float,
+        default=None,
+        help="override env.scene.staging_gap (m), e.g. 0.05 so that no start touches the buck",
+    )
+    parser.add_argument("--impl", default="jax", help="MJX implementation (jax or warp)")
+    parser.add_argument("--horizon", type=int, default=600, help="episode cap (the paper's: 600)")
+    parser.add_argument("--out", default=None, help="write the results as JSON here")
+    parser.add_argument(
+        "--per-world", action="store_true", help="also store every world's arrays in the JSON"
+    )
+    args = parser.parse_args()
+
+    scene = SceneConfig() if args.staging_gap is None else SceneConfig(staging_gap=args.staging_gap)
+    env_cfg = EnvConfig(impl=args.impl, num_envs=args.episodes, horizon=args.horizon, scene=scene)
+    env = WindowInsertionEnv(env_cfg)
+    overrides = HUMAN_AIM if args.aim == "human" else {}
+    installer = Installer.make(env, InstallerConfig(**overrides))
+    batch_env = BatchEnv(env, args.episodes)
+    run = jax.jit(lambda key: evaluate_expert(installer, batch_env, key))
+
+    t0 = time.perf_counter()
+    compiled = run.lower(jax.random.key(args.seed)).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    stats = jax.block_until_ready(compiled(jax.random.key(args.seed)))
+    run_s = time.perf_counter() - t0
+
+    result = summarise(stats, env.cfg.control_dt)
+    result.update(
+        {
+            "aim": args.aim,
+            "installer_config": dataclasses.asdict(installer.cfg),
+            "seed": args.seed,
+            "impl": args.impl,
+            "horizon": args.horizon,
+            "staging_gap": env.cfg.scene.staging_gap,
+            "device": str(jax.devices()[0]),
+            "host": platform.node(),
+            "compile_s": compile_s,
+            "run_s": run_s,
+            "date": time.strftime("%Y-%m-%d"),
+        }
+    )
+    rows = [
+        ("episodes", result["episodes"]),
+        (
+            "success rate",
+            f"{result['success_rate']:.3f}  (95% CI {lo:.3f}-{hi:.3f})"
+            if (lo := result["success_ci95"][0]) is not None and (hi := result["success_ci95"][1])
+            else result["success_rate"],
+        ),
+        ("median time to seat (s)", result["median_time_to_seat_s"]),
+        ("p90 time to seat (s)", result["p90_time_to_seat_s"]),
+        ("episodes with a recovery", f"{result['episodes_with_recovery']:.3f}"),
+        ("recoveries / episode", f"{result['recoveries_per_episode']:.2f}"),
+        ("pivots left / all", f"{result['pivot_left_fraction']} of {result['pivots']}"),
+        (
+            "peak force median / max (N)",
+            f"{result['peak_force_median_N']:.0f} / {result['peak_force_max_N']:.0f}",
+        ),
+        ("failures", result["failures"]),
+        ("compile / run (s)", f"{compile_s:.0f} / {run_s:.0f}"),
+        ("device", result["device"]),
+    ]
+    width = max(len(k) for k, _ in rows)
+    print(f"expert ({args.aim} aim)")
+    for k, v in rows:
+        print(f"  {k:<{width}}  {v}")
+    if args.per_world:
+        result["per_world"] = {k: np.asarray(v).tolist() for k, v in stats.items()}
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,49 @@
+"""The scripted installer (paper Sec. 3.2): an expert policy with privileged state, the takeover
+predicates it watches, and the control-sharing wrapper that lets it take over from the agent.
+
+    predicates.py  cues (what the installer sees), the five predicates, hazards, InstallerConfig
+    expert.py      the expert: align, insert, seat; retract, pivot left/right, wiggle
+    rollouts.py    batched expert rollouts (demonstrations) and evaluation, one program each
+    sharing.py     ControlSharing over a BatchEnv, and the action-chunk queue
+"""
+
+from iil_jax.installer.expert import (
+    PHASES,
+    ExpertMemory,
+    Installer,
+    expert_action,
+    expert_policy,
+    init_expert,
+)
+from iil_jax.installer.predicates import (
+    HAZARDS,
+    HUMAN_AIM,
+    PREDICATES,
+    Cues,
+    InstallerConfig,
+    WatchMemory,
+)
+from iil_jax.installer.rollouts import evaluate_expert, expert_rollout, init_carry
+from iil_jax.installer.sharing import ChunkQueue, ControlSharing, SharingState, next_chunk_action
+
+__all__ = [
+    "HAZARDS",
+    "HUMAN_AIM",
+    "PHASES",
+    "PREDICATES",
+    "ChunkQueue",
+    "ControlSharing",
+    "Cues",
+    "ExpertMemory",
+    "Installer",
+    "InstallerConfig",
+    "SharingState",
+    "WatchMemory",
+    "evaluate_expert",
+    "expert_action",
+    "expert_policy",
+    "expert_rollout",
+    "init_carry",
+    "init_expert",
+    "next_chunk_action",
+]
