@@ -39,8 +39,10 @@ class SceneConfig:
     )
     panel_mass: float = 6.0  # a 0.5 m x 0.5 m double-glazed unit with its frame
     panel_thickness: float = 0.06  # also the jamb depth: a seated panel sits flush with the wall
-    staging_gap: float = 0.03  # panel's leading face to the buck's front face at the staging pose;
-    # larger than 0.25 m * sin(5 deg) = 22 mm so a +-5 deg start never begins in contact
+    staging_gap: float = 0.03  # panel's leading face to the buck's front face at the staging pose.
+    # KNOWN DEFECT: too small. With yaw and pitch both at 5 deg a corner leads the face by
+    # 0.25 m * (sin 5 + sin 5) = 44 mm, so ~15% of random starts begin with a corner inside the
+    # buck (measured); 0.05 is the planned fix (needs the seat/jam tests and benches re-run).
     timestep: float = 0.002  # 500 Hz physics and OSC
     solver_iterations: int = 8  # Newton; 1 iteration tunnels, CG diverges (measured)
     ls_iterations: int = 16
