@@ -168,11 +168,7 @@ def make_train(cfg: config_lib.Config):
             chunk = jnp.where(need[:, None], agent.sample_actions(state.obs, key_a), chunk)
             index = jnp.where(need, 0, index)
             action = chunk.reshape(-1, h, ACTION_DIM)[jnp.arange(n), index]
-            nxt = (
-                jax.vmap(env.step)(state, action)
-                if eval_env.batch_mode == "vmap"
-                else (jax.lax.map(lambda a: env.step(*a), (state, action)))
-            )
+            nxt = eval_env._batched(env.step, state, action)  # no auto-reset here
             # finished worlds are frozen where they ended (Warp's shared buffers: scratch)
             nxt = jax.tree.map(
                 lambda a, b: (
