@@ -80,10 +80,12 @@ def test_human_aim_jams_then_recovers_and_seats(installer, act, jit_env):
 def wedged(installer, jit_env):
     """Physically wedged states: 5 deg yawed panels pushed straight bind mid-depth."""
     reset, step = jit_env
+    # 10 mm pushes: cross the staging gap, then six more bind the yawed panel in the jamb
+    pushes = round(installer.env.cfg.scene.staging_gap / 0.01) + 6
     states = []
     for yaw in (5.0, -5.0):
         state = reset(jax.random.key(0), InitialCondition.make(rot_offset_deg=(0, 0, yaw)))
-        for _ in range(9):
+        for _ in range(pushes):
             state = step(state, STRAIGHT)
         states.append(state)
     return states

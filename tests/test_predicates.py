@@ -16,7 +16,7 @@ from iil_jax.installer import predicates as P
 from iil_jax.installer.predicates import Cues, InstallerConfig
 
 CFG = InstallerConfig()
-STAGING_X = -0.09  # panel centre x error at the staging pose (30 mm gap + 60 mm thickness)
+STAGING_X = -0.09  # panel centre x error 30 mm before the buck face, approaching (60 mm jamb)
 
 
 @pytest.fixture(scope="module")

@@ -28,6 +28,7 @@ STOP_THICKNESS = 0.02
 # stays well inside joint 4's +-120 deg range over the whole stroke.
 BUCK_FRONT_X = 0.80
 OPENING_CENTRE_Z = 0.6
+PANEL_HALF_WIDTH = 0.25  # the 0.5 m x 0.5 m panel (in-plane half extents)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,10 +40,9 @@ class SceneConfig:
     )
     panel_mass: float = 6.0  # a 0.5 m x 0.5 m double-glazed unit with its frame
     panel_thickness: float = 0.06  # also the jamb depth: a seated panel sits flush with the wall
-    staging_gap: float = 0.03  # panel's leading face to the buck's front face at the staging pose.
-    # KNOWN DEFECT: too small. With yaw and pitch both at 5 deg a corner leads the face by
-    # 0.25 m * (sin 5 + sin 5) = 44 mm, so ~15% of random starts begin with a corner inside the
-    # buck (measured); 0.05 is the planned fix (needs the seat/jam tests and benches re-run).
+    staging_gap: float = 0.05  # panel's leading face to the buck's front face at the staging pose:
+    # more than the 44 mm a corner leads the face at 5 deg yaw and pitch plus the 5 mm offset, so
+    # no random start begins inside the buck (EnvConfig.validate checks it against the noise)
     timestep: float = 0.002  # 500 Hz physics and OSC
     solver_iterations: int = 8  # Newton; 1 iteration tunnels, CG diverges (measured)
     ls_iterations: int = 16
@@ -54,7 +54,7 @@ class SceneConfig:
             "clearance": 0.0 < self.clearance < 0.05,
             "panel_mass": 0.0 < self.panel_mass <= 12.0,
             "panel_thickness": 0.01 <= self.panel_thickness <= 0.12,
-            "staging_gap": 0.023 <= self.staging_gap <= 0.2,
+            "staging_gap": 0.0 < self.staging_gap <= 0.2,
             "timestep": 0.0 < self.timestep <= 0.005,
             "solver_iterations": self.solver_iterations >= 1,
             "ls_iterations": self.ls_iterations >= 1,
@@ -96,7 +96,7 @@ class SceneInfo:
 
 def _set_buck(spec: mujoco.MjSpec, cfg: SceneConfig) -> None:
     """Rebuilds the buck_* boxes (in the buck body frame, at the seated panel centre)."""
-    half_panel = 0.25
+    half_panel = PANEL_HALF_WIDTH
     a = half_panel + cfg.clearance / 2.0  # opening half width
     half_depth = cfg.panel_thickness / 2.0
     wj = JAMB_WIDTH / 2.0
@@ -183,7 +183,7 @@ def build(cfg: SceneConfig | None = None) -> tuple[mujoco.MjModel, SceneInfo]:
     seat_quat = np.array([np.cos(np.pi / 4), 0.0, np.sin(np.pi / 4), 0.0])  # local z -> world +x
     seat_pos = m.body_pos[buck_body].copy()
     insertion_axis = np.array([1.0, 0.0, 0.0])
-    half = np.array([0.25, 0.25, cfg.panel_thickness / 2.0])
+    half = np.array([PANEL_HALF_WIDTH, PANEL_HALF_WIDTH, cfg.panel_thickness / 2.0])
     staging_pos = seat_pos - insertion_axis * (cfg.panel_thickness + cfg.staging_gap)
     grasp_offset = cfg.panel_thickness / 2.0
     partial = {

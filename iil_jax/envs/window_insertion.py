@@ -108,6 +108,14 @@ class EnvConfig:
             raise ValueError("env.friction_low/friction_high: need 0 <= low <= high")
         if not 0 < self.success_cos <= 1:
             raise ValueError(f"env.success_cos must be in (0, 1], got {self.success_cos!r}")
+        # the leading corner of a panel turned by the largest yaw and pitch, shifted by the
+        # largest offset, must start clear of the buck (a start inside it is a blown-up contact)
+        lead = 2 * scene.PANEL_HALF_WIDTH * np.sin(np.deg2rad(self.rot_noise_deg)) + self.pos_noise
+        if self.scene.staging_gap <= lead:
+            raise ValueError(
+                f"env.scene.staging_gap={self.scene.staging_gap!r} must exceed {lead:.4f} m, the "
+                "lead of a corner at the largest env.rot_noise_deg/env.pos_noise start"
+            )
         ratio = self.control_dt / self.scene.timestep
         if abs(ratio - round(ratio)) > 1e-6:
             raise ValueError("env.control_dt must be a whole multiple of env.scene.timestep")
