@@ -47,7 +47,11 @@
                     <geom class="iiwa_visual" type="cylinder" size="0.04 0.04" pos="0 0 0.04" rgba="0.2 0.2 0.2 1"/>
                     <geom class="iiwa_visual" type="cylinder" size="0.06 0.01" pos="0 0 0.09" rgba="0.1 0.1 0.1 1"/>
                     <site name="tcp" pos="0 0 0.1" size="0.01" rgba="1 0 0 1"/>
-                    <camera name="wrist" pos="0.09 0 0.06" xyaxes="0 -1 0 0.5 0 0.866" fovy="70"/>
+                    <!-- wrist camera on a bracket beside the flange, 9 cm off the tool axis (above it at
+                         the staging pose) and 5 cm behind the flange, looking along the tool axis
+                         tilted 10 deg towards it: through the glass it sees the head jamb and
+                         both side jambs of the opening with the cup at the bottom of the image -->
+                    <camera name="wrist" pos="-0.1 0 0.0" xyaxes="0 -1 0 -0.985 0 0.174" fovy="100"/>
                   </body>
                 </body>
               </body>

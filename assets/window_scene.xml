@@ -43,14 +43,17 @@
     <texture name="grid" type="2d" builtin="checker" rgb1="0.32 0.34 0.36" rgb2="0.28 0.3 0.32"
              width="256" height="256"/>
     <material name="floor" texture="grid" texrepeat="8 8"/>
-    <material name="glass" rgba="0.55 0.75 0.9 0.9"/>
+    <!-- translucent: the wrist camera, behind the panel, sees the buck through it -->
+    <material name="glass" rgba="0.55 0.75 0.9 0.4"/>
   </asset>
 
   <worldbody>
     <light name="key" pos="0.3 -1.2 2.5" dir="0.2 0.5 -1" diffuse="0.8 0.8 0.8"/>
     <light name="fill" pos="1.5 1.0 1.8" dir="-0.5 -0.3 -0.6" diffuse="0.4 0.4 0.4"/>
     <geom name="floor" type="plane" size="3 3 0.1" material="floor" contype="0" conaffinity="0"/>
-    <camera name="side" pos="0.62 -0.75 0.95" xyaxes="0.985 0.174 0 -0.09 0.51 0.855" fovy="55"/>
+    <!-- close-up of the left jamb's inner edge; iil_jax.envs.scene re-aims it from the buck
+         geometry (see SIDE_CAM_* there for why this view resolves the 1 mm gap) -->
+    <camera name="side" pos="0.66 -0.263 0.6" xyaxes="0.0857 -0.9963 0 0 0 1" fovy="20"/>
 
     <include file="iiwa14.xml"/>
 
@@ -70,7 +73,8 @@
       <geom name="buck_right" class="buck" pos="0 0.291 0" size="0.03 0.04 0.331"/>
       <geom name="buck_head" class="buck" pos="0 0 0.291" size="0.03 0.251 0.04"/>
       <geom name="buck_sill" class="buck" pos="0 0 -0.291" size="0.03 0.251 0.04"/>
-      <geom name="buck_stop" class="buck" pos="0.04 0 0" size="0.01 0.331 0.331" rgba="0.5 0.4 0.3 1"/>
+      <!-- the stop is dark so that the gap between panel edge and jamb reads as a dark line -->
+      <geom name="buck_stop" class="buck" pos="0.04 0 0" size="0.01 0.331 0.331" rgba="0.22 0.17 0.12 1"/>
       <site name="seat" pos="0 0 0" quat="0.7071068 0 0.7071068 0" size="0.01" rgba="0 1 0 1"/>
     </body>
   </worldbody>

@@ -213,7 +213,6 @@ def test_diverged_world_is_flagged_and_never_nan(env, jit_env):
         ({"impl": "cuda"}, "env.impl"),
         ({"obs_mode": "rgb"}, "env.obs_mode"),
         ({"horizon": 0}, "env.horizon"),
-        ({"obs_mode": "pixels"}, "env.obs_mode"),
         ({"scene": SceneConfig(clearance=-0.001)}, "env.scene.clearance"),
         ({"friction_low": 0.9}, "env.friction_low"),
     ],

@@ -28,6 +28,14 @@ STOP_THICKNESS = 0.02
 # stays well inside joint 4's +-120 deg range over the whole stroke.
 BUCK_FRONT_X = 0.80
 OPENING_CENTRE_Z = 0.6
+# Side camera (see `_set_side_camera`): a close-up of the left jamb's inner edge, the one place
+# where a 1 mm gap can be resolved at 128 x 128. At 0.14 m with a 20 deg field of view a pixel
+# spans 0.39 mm there, so the nominal 1 mm gap per side is ~2.5 pixels wide. It looks along the
+# insertion axis (the only direction that sees into the slot between panel edge and jamb), from
+# 12 mm outside the edge so that the panel's side face and the jamb's front face are both in view.
+SIDE_CAM_DISTANCE = 0.14  # m in front of the buck's front face
+SIDE_CAM_OUTSET = 0.012  # m outside the opening's edge
+SIDE_CAM_FOVY = 20.0  # deg
 PANEL_HALF_WIDTH = 0.25  # the 0.5 m x 0.5 m panel (in-plane half extents)
 
 
@@ -118,6 +126,23 @@ def _set_buck(spec: mujoco.MjSpec, cfg: SceneConfig) -> None:
         geom.solref = [cfg.contact_timeconst, 1.0]
 
 
+def _set_side_camera(spec: mujoco.MjSpec, cfg: SceneConfig) -> None:
+    """Aims the fixed `side` camera at the midpoint of the left jamb's inner front edge."""
+    target = np.array([BUCK_FRONT_X, -(PANEL_HALF_WIDTH + cfg.clearance / 2.0), OPENING_CENTRE_Z])
+    pos = target + np.array([-SIDE_CAM_DISTANCE, -SIDE_CAM_OUTSET, 0.0])
+    forward = (target - pos) / np.linalg.norm(target - pos)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    quat = np.zeros(4)
+    # MuJoCo cameras look along -z of their frame with y up: columns (x, y, z) = (right, up, -fwd)
+    mujoco.mju_mat2Quat(quat, np.stack([right, up, -forward], axis=1).ravel())
+    cam = spec.camera("side")
+    cam.pos = pos
+    cam.quat = quat
+    cam.fovy = SIDE_CAM_FOVY
+
+
 def build_spec(cfg: SceneConfig) -> mujoco.MjSpec:
     """Loads the MJCF and applies `cfg`. Returns an uncompiled spec (callers may edit further)."""
     cfg.validate()
@@ -140,6 +165,7 @@ def build_spec(cfg: SceneConfig) -> mujoco.MjSpec:
     weld.data = data
     weld.solref = [cfg.suction_timeconst, 1.0]
     _set_buck(spec, cfg)
+    _set_side_camera(spec, cfg)
     return spec
 
 

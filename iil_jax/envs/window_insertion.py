@@ -25,13 +25,14 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from iil_jax.envs import osc, scene
+from iil_jax.envs import osc, render, scene
 from iil_jax.envs.osc import quat_conj, quat_from_rotvec, quat_mul, quat_to_rotvec
 
 ACTION_DIM = 7
 PROPRIO_DIM = 18  # q (7), qdot (7), suction-face position (3), suction state g (1)
 STATE_DIM = PROPRIO_DIM + 12 + 6 + len(scene.BUCK_SURFACES)
 IMAGE_SHAPE = (128, 128, 3)  # wrist and side cameras, uint8 (pixels mode)
+CAMERAS = ("wrist", "side")  # obs keys of the pixels mode, named after the model's cameras
 OBS_MODES = ("state", "proprio", "pixels")
 IMPLS = ("jax", "warp")
 BATCH_MODES = ("auto", "vmap", "map")
@@ -78,11 +79,6 @@ class EnvConfig:
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
                 raise ValueError(f"env.{key}={getattr(self, key)!r}; allowed: {', '.join(allowed)}")
-        if self.obs_mode == "pixels":
-            raise ValueError(
-                "env.obs_mode='pixels': camera rendering is not implemented yet; use 'state' or "
-                "'proprio' (the observation structure reserves wrist/side 128x128x3 uint8 images)"
-            )
         positive = (
             "num_envs",
             "control_dt",
@@ -188,6 +184,12 @@ class WindowInsertionEnv:
         # the JAX-impl substep mirrors mjx.step for the semi-implicit Euler integrator
         assert self.mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
         self._base_friction = jnp.asarray(self.mj_model.geom_friction)
+        # pixels mode: a JAX ray caster (render.py), which runs on CPU and inside vmap alike
+        self.renderer = (
+            render.Renderer.build(self.mj_model, CAMERAS, IMAGE_SHAPE[0], IMAGE_SHAPE[1])
+            if cfg.obs_mode == "pixels"
+            else None
+        )
         self._gravity = float(-self.mj_model.opt.gravity[2])
 
     # ------------------------------------------------------------------ properties
@@ -201,8 +203,7 @@ class WindowInsertionEnv:
         if self.cfg.obs_mode == "state":
             spec["state"] = ((STATE_DIM,), jnp.float32)
         if self.cfg.obs_mode == "pixels":
-            spec["wrist"] = (IMAGE_SHAPE, jnp.uint8)
-            spec["side"] = (IMAGE_SHAPE, jnp.uint8)
+            spec.update({name: (IMAGE_SHAPE, jnp.uint8) for name in CAMERAS})
         return spec
 
     # ------------------------------------------------------------------ reset
@@ -471,6 +472,12 @@ class WindowInsertionEnv:
                 ]
             )
             obs["state"] = state.astype(jnp.float32)
+        if self.cfg.obs_mode == "pixels":
+            # fresh kinematics of this qpos: the stepped data's geom poses predate the last
+            # substep's integration, and recomputing them with the JAX smooth model gives the
+            # same images whichever impl stepped the physics
+            poses = render.pose_data(self.smooth_model, self._template, data.qpos)
+            obs.update(render.render_rgb(self.renderer, poses))
         return obs
 
     def _metrics(self, s: dict, diverged: jax.Array) -> dict[str, jax.Array]:

@@ -1,0 +1,371 @@
+"""Batched camera rendering in pure JAX: a ray caster over the scene's primitive geoms.
+
+Why a ray caster of our own: MJX's batch renderer (`mjx.render`) exists only for the Warp
+implementation on NVIDIA GPUs, while tests and CI run on CPU. The scene is a handful of analytic
+primitives (box, plane, capsule, cylinder, sphere; no meshes), so exact ray-primitive intersection
+for every (ray, geom) pair is cheap and vectorises over pixels, geoms and worlds alike.
+
+Camera model (MuJoCo's): the camera looks along -z of its frame, y is up, x is right; `fovy` is the
+vertical field of view; pixel (row, col) looks through the centre of its cell, row 0 at the top.
+Visibility follows `mj_ray`: geoms in the rendered groups (MuJoCo's default 0, 1, 2), alpha > 0,
+one-sided planes clipped to their size. Hits at distance >= 0 from the camera count.
+
+Shading: Lambertian, the model's lights taken as directional (their `dir`, `diffuse`), plus the
+headlight (diffuse along the view ray, ambient), no shadows. Colours are `geom_rgba`, or the
+material's rgba (times the mean texel of its texture) where the geom keeps the default rgba, as
+MuJoCo's renderer does. Translucent geoms (0 < alpha < 1: the glass panel) are composited once over
+the nearest opaque hit behind them, so the wrist camera sees the buck through the glass; depth and
+geom id report the first hit, translucent or not, which is what `mj_ray` returns.
+
+The renderer reads only `geom_xpos`, `geom_xmat`, `cam_xpos`, `cam_xmat` of an `mjx.Data`, so any
+implementation's data works once its kinematics and `camlight` are current (`pose_data`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+_GT = mujoco.mjtGeom
+SUPPORTED_TYPES = (
+    _GT.mjGEOM_PLANE,
+    _GT.mjGEOM_SPHERE,
+    _GT.mjGEOM_CAPSULE,
+    _GT.mjGEOM_CYLINDER,
+    _GT.mjGEOM_BOX,
+)
+BACKGROUND = np.array([0.16, 0.17, 0.19], np.float32)  # rays that hit nothing
+_DEFAULT_RGBA = np.array([0.5, 0.5, 0.5, 1.0], np.float32)  # MuJoCo's geom rgba default
+_NO_HIT = np.float32(np.inf)
+
+
+class Frame(NamedTuple):
+    """One camera image. rgb: uint8 (H, W, 3); dist: float32 (H, W), distance along the unit view
+    ray to the first hit, -1 where nothing is hit (mj_ray's convention); geom_id: int32 (H, W),
+    the first hit's geom, -1 for none; opaque_id: int32 (H, W), the first opaque geom (what shows
+    through the glass)."""
+
+    rgb: jax.Array
+    dist: jax.Array
+    geom_id: jax.Array
+    opaque_id: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class _GeomClass:
+    """Geoms of one type and one opacity class, intersected together (static numpy)."""
+
+    geom_type: int
+    ids: np.ndarray  # (n,) geom ids
+    size: np.ndarray  # (n, 3)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Renderer:
+    """Static render tables for one compiled model (host numpy; built once, never traced).
+
+    Use `Renderer.build(mj_model, ...)`, then the pure functions `render`, `render_rgb`, `cast`.
+    """
+
+    cameras: tuple[str, ...]
+    cam_ids: np.ndarray  # (ncam,) model camera ids, in `cameras` order
+    height: int
+    width: int
+    ray_dirs_cam: np.ndarray  # (ncam, H * W, 3) unit view rays in each camera's frame
+    opaque: tuple[_GeomClass, ...]
+    translucent: tuple[_GeomClass, ...]
+    geom_type: np.ndarray  # (ngeom,) mjtGeom of every model geom
+    geom_size: np.ndarray  # (ngeom, 3)
+    geom_rgb: np.ndarray  # (ngeom, 3) linear colour, material applied
+    geom_alpha: np.ndarray  # (ngeom,)
+    light_dirs: np.ndarray  # (nlight, 3) unit directions the light travels, world frame
+    light_diffuse: np.ndarray  # (nlight, 3)
+    head_diffuse: np.ndarray  # (3,)
+    ambient: np.ndarray  # (3,)
+
+    @classmethod
+    def build(
+        cls,
+        m: mujoco.MjModel,
+        cameras: tuple[str, ...] = ("wrist", "side"),
+        height: int = 128,
+        width: int = 128,
+        geom_groups: tuple[int, ...] = (0, 1, 2),
+    ) -> Renderer:
+        """Reads geoms, materials, lights and camera intrinsics from `m`.
+
+        geom_groups: rendered geom groups (MuJoCo's viewer shows 0-2 by default). Collision-less
+        visual geoms (the arm, group 2) are drawn: they are what the robot looks like.
+        """
+        cam_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in cameras])
+        if (cam_ids < 0).any():
+            raise ValueError(f"cameras {cameras}: not all exist in the model")
+        if np.any(m.cam_sensorsize[cam_ids] > 0):
+            raise ValueError("cameras with sensorsize/intrinsics are not supported; use fovy")
+        if np.any(m.light_bodyid != 0) or np.any(m.light_mode != 0):
+            raise ValueError("only world-fixed lights are supported (they are taken as fixed)")
+        dirs = np.stack([camera_rays(float(m.cam_fovy[c]), height, width) for c in cam_ids])
+
+        rgba = m.geom_rgba.astype(np.float32).copy()
+        for g in range(m.ngeom):
+            mat = m.geom_matid[g]
+            if mat >= 0 and np.allclose(rgba[g], _DEFAULT_RGBA):
+                rgba[g] = m.mat_rgba[mat]
+                tex = m.mat_texid[mat, mujoco.mjtTextureRole.mjTEXROLE_RGB]
+                if tex >= 0:  # textures are not sampled: their mean colour tints the material
+                    rgba[g, :3] *= _mean_texel(m, tex)
+        visible = np.isin(m.geom_group, geom_groups) & (rgba[:, 3] > 0)
+        unsupported = set(m.geom_type[visible]) - {int(t) for t in SUPPORTED_TYPES}
+        if unsupported:
+            names = [mujoco.mjtGeom(t).name for t in sorted(unsupported)]
+            raise ValueError(f"geom types {names} are not supported by the ray caster")
+
+        def classes(mask):
+            out = []
+            for t in SUPPORTED_TYPES:
+                ids = np.flatnonzero(mask & (m.geom_type == t))
+                if ids.size:
+                    out.append(_GeomClass(int(t), ids, m.geom_size[ids].astype(np.float32)))
+            return tuple(out)
+
+        lights = np.asarray(m.light_dir, np.float32).reshape(-1, 3)
+        lights = lights / np.linalg.norm(lights, axis=1, keepdims=True)
+        head = m.vis.headlight
+        return cls(
+            cameras=tuple(cameras),
+            cam_ids=cam_ids,
+            height=height,
+            width=width,
+            ray_dirs_cam=dirs.astype(np.float32),
+            opaque=classes(visible & (rgba[:, 3] >= 1.0)),
+            translucent=classes(visible & (rgba[:, 3] < 1.0)),
+            geom_type=m.geom_type.copy(),
+            geom_size=m.geom_size.astype(np.float32),
+            geom_rgb=rgba[:, :3],
+            geom_alpha=rgba[:, 3],
+            light_dirs=lights,
+            light_diffuse=np.asarray(m.light_diffuse, np.float32).reshape(-1, 3),
+            head_diffuse=np.asarray(head.diffuse, np.float32) * float(head.active),
+            ambient=np.asarray(head.ambient, np.float32)
+            + np.asarray(m.light_ambient, np.float32).reshape(-1, 3).sum(0),
+        )
+
+
+def _mean_texel(m: mujoco.MjModel, tex: int) -> np.ndarray:
+    n, c = m.tex_height[tex] * m.tex_width[tex], m.tex_nchannel[tex]
+    data = m.tex_data[m.tex_adr[tex] : m.tex_adr[tex] + n * c].reshape(n, c)
+    return data[:, :3].mean(0).astype(np.float32) / 255.0
+
+
+def camera_rays(fovy_deg: float, height: int, width: int) -> np.ndarray:
+    """Unit view rays (H * W, 3) in the camera frame, row-major from the top-left pixel."""
+    tan_half = np.tan(np.deg2rad(fovy_deg) / 2.0)
+    cols = (2.0 * (np.arange(width) + 0.5) / width - 1.0) * tan_half * width / height
+    rows = (1.0 - 2.0 * (np.arange(height) + 0.5) / height) * tan_half
+    u, v = np.meshgrid(cols, rows)  # (H, W) each
+    d = np.stack([u, v, -np.ones_like(u)], axis=-1).reshape(-1, 3)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+# ----------------------------------------------------------------------------- intersection
+# Each function takes the ray origin o (n, 3) and directions d (R, n, 3) in the local frames of n
+# geoms of one type, sizes (n, 3), and returns the nearest hit distance t >= 0, (R, n), inf if none.
+# All rays of a camera share one origin, which is why o carries no ray axis.
+
+
+def _first_positive(t_near, t_far, hit):
+    t = jnp.where(t_near >= 0, t_near, t_far)
+    return jnp.where(hit & (t >= 0), t, _NO_HIT)
+
+
+def _quadratic(a, half_b, c):
+    """Roots of a t^2 + 2 half_b t + c; (near, far, real)."""
+    disc = half_b * half_b - a * c
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    a_safe = jnp.where(a > 1e-12, a, 1.0)
+    return (-half_b - sq) / a_safe, (-half_b + sq) / a_safe, (disc >= 0) & (a > 1e-12)
+
+
+def _ray_plane(o, d, size):
+    # one-sided, like mj_ray: only rays travelling towards -z (seeing the front face) hit
+    dz = d[..., 2]
+    t = -o[None, :, 2] / jnp.where(dz < -1e-12, dz, -1.0)
+    p = o[None] + t[..., None] * d
+    inside = lambda k: (size[None, :, k] <= 0) | (jnp.abs(p[..., k]) <= size[None, :, k])
+    hit = (dz < -1e-12) & (t >= 0) & inside(0) & inside(1)
+    return jnp.where(hit, t, _NO_HIT)
+
+
+def _ray_sphere_at(o, d, radius, z_centre):
+    oc = o.at[:, 2].add(-z_centre)  # (n, 3)
+    half_b = jnp.einsum("rnk,nk->rn", d, oc)
+    c = jnp.sum(oc * oc, axis=1) - radius**2
+    near, far, real = _quadratic(jnp.ones_like(half_b), half_b, c[None])
+    return _first_positive(near, far, real)
+
+
+def _ray_sphere(o, d, size):
+    return _ray_sphere_at(o, d, size[:, 0], 0.0)
+
+
+def _ray_side(o, d, radius, half_height):
+    """Lateral surface of the z-axis cylinder |z| <= half_height."""
+    dx, dy = d[..., 0], d[..., 1]
+    a = dx * dx + dy * dy
+    half_b = o[None, :, 0] * dx + o[None, :, 1] * dy
+    c = (o[:, 0] ** 2 + o[:, 1] ** 2 - radius**2)[None]
+    near, far, real = _quadratic(a, half_b, c)
+    z_near = o[None, :, 2] + near * d[..., 2]
+    z_far = o[None, :, 2] + far * d[..., 2]
+    t_near = jnp.where(real & (jnp.abs(z_near) <= half_height) & (near >= 0), near, _NO_HIT)
+    t_far = jnp.where(real & (jnp.abs(z_far) <= half_height) & (far >= 0), far, _NO_HIT)
+    return jnp.minimum(t_near, t_far)
+
+
+def _ray_capsule(o, d, size):
+    r, h = size[:, 0], size[:, 1]
+    caps = jnp.minimum(_ray_sphere_at(o, d, r, h), _ray_sphere_at(o, d, r, -h))
+    return jnp.minimum(_ray_side(o, d, r, h), caps)
+
+
+def _ray_cylinder(o, d, size):
+    r, h = size[:, 0], size[:, 1]
+    dz = d[..., 2]
+    dz_safe = jnp.where(jnp.abs(dz) > 1e-12, dz, 1e-12)
+    t_caps = []
+    for sign in (1.0, -1.0):
+        t = (sign * h[None] - o[None, :, 2]) / dz_safe
+        px, py = o[None, :, 0] + t * d[..., 0], o[None, :, 1] + t * d[..., 1]
+        t_caps.append(jnp.where((t >= 0) & (px * px + py * py <= (r * r)[None]), t, _NO_HIT))
+    return jnp.minimum(_ray_side(o, d, r, h), jnp.minimum(*t_caps))
+
+
+def _ray_box(o, d, size):
+    # slabs; a zero direction component gets a huge inverse, which keeps the slab test exact
+    inv = 1.0 / jnp.where(jnp.abs(d) > 1e-12, d, 1e-12)
+    t1 = (-size[None] - o[None]) * inv
+    t2 = (size[None] - o[None]) * inv
+    t_near = jnp.max(jnp.minimum(t1, t2), axis=-1)
+    t_far = jnp.min(jnp.maximum(t1, t2), axis=-1)
+    return _first_positive(t_near, t_far, t_near <= t_far)
+
+
+_INTERSECT = {
+    int(_GT.mjGEOM_PLANE): _ray_plane,
+    int(_GT.mjGEOM_SPHERE): _ray_sphere,
+    int(_GT.mjGEOM_CAPSULE): _ray_capsule,
+    int(_GT.mjGEOM_CYLINDER): _ray_cylinder,
+    int(_GT.mjGEOM_BOX): _ray_box,
+}
+
+
+def _nearest(classes, data: mjx.Data, origin, dirs):
+    """Nearest hit over `classes`: distance (R,) (inf if none) and geom id (R,) (-1 if none)."""
+    t_best = jnp.full(dirs.shape[0], _NO_HIT)
+    g_best = jnp.full(dirs.shape[0], -1, jnp.int32)
+    for gc in classes:  # a few geom types: a static Python loop, each vectorised over rays x geoms
+        pos = data.geom_xpos[gc.ids]  # (n, 3)
+        mat = data.geom_xmat[gc.ids]  # (n, 3, 3), local -> world
+        o_local = jnp.einsum("nkj,nk->nj", mat, origin[None] - pos)
+        d_local = jnp.einsum("rk,nkj->rnj", dirs, mat)
+        t = _INTERSECT[gc.geom_type](o_local, d_local, jnp.asarray(gc.size))  # (R, n)
+        k = jnp.argmin(t, axis=1)
+        t_min = jnp.take_along_axis(t, k[:, None], axis=1)[:, 0]
+        closer = t_min < t_best
+        t_best = jnp.where(closer, t_min, t_best)
+        g_best = jnp.where(closer, jnp.asarray(gc.ids, jnp.int32)[k], g_best)
+    return t_best, g_best
+
+
+def _normal(r: Renderer, data: mjx.Data, origin, dirs, t, geom):
+    """World-frame unit normal (R, 3) at each hit, facing the ray; zeros where nothing is hit."""
+    g = jnp.maximum(geom, 0)
+    pos, mat = data.geom_xpos[g], data.geom_xmat[g]  # (R, 3), (R, 3, 3)
+    hit_point = origin[None] + jnp.where(jnp.isfinite(t), t, 0.0)[:, None] * dirs
+    p = jnp.einsum("rkj,rk->rj", mat, hit_point - pos)
+    size = jnp.asarray(r.geom_size)[g]
+    gtype = jnp.asarray(r.geom_type)[g]
+    z_axis = jnp.zeros_like(p).at[:, 2].set(1.0)
+    radial = p.at[:, 2].set(0.0)
+    capsule_axis = p.at[:, 2].add(-jnp.clip(p[:, 2], -size[:, 1], size[:, 1]))
+    on_cap = (size[:, 1] - jnp.abs(p[:, 2])) < (size[:, 0] - jnp.linalg.norm(radial, axis=1))
+    cylinder = jnp.where(on_cap[:, None], z_axis * jnp.sign(p[:, 2:3]), radial)
+    face = jnp.argmin(size - jnp.abs(p), axis=1)  # the box face nearest the hit point
+    box = jax.nn.one_hot(face, 3) * jnp.sign(p)
+    by_type = {
+        _GT.mjGEOM_PLANE: z_axis,
+        _GT.mjGEOM_SPHERE: p,
+        _GT.mjGEOM_CAPSULE: capsule_axis,
+        _GT.mjGEOM_CYLINDER: cylinder,
+        _GT.mjGEOM_BOX: box,
+    }
+    n_local = jnp.select([gtype[:, None] == int(k) for k in by_type], list(by_type.values()))
+    n_local = n_local / jnp.maximum(jnp.linalg.norm(n_local, axis=1, keepdims=True), 1e-12)
+    n = jnp.einsum("rjk,rk->rj", mat, n_local)
+    n = jnp.where(jnp.sum(n * dirs, axis=1, keepdims=True) > 0, -n, n)
+    return jnp.where((geom >= 0)[:, None], n, 0.0)
+
+
+def _shade(r: Renderer, normal, dirs, geom):
+    """Lambertian colour (R, 3) in [0, 1]; the background where nothing is hit."""
+    lambert = jnp.maximum(-normal @ jnp.asarray(r.light_dirs).T, 0.0)  # (R, nlight)
+    light = jnp.asarray(r.ambient) + lambert @ jnp.asarray(r.light_diffuse)
+    light = light + jnp.maximum(-jnp.sum(normal * dirs, axis=1, keepdims=True), 0.0) * jnp.asarray(
+        r.head_diffuse
+    )
+    colour = jnp.clip(jnp.asarray(r.geom_rgb)[jnp.maximum(geom, 0)] * light, 0.0, 1.0)
+    return jnp.where((geom >= 0)[:, None], colour, jnp.asarray(BACKGROUND))
+
+
+def cast(r: Renderer, data: mjx.Data, origin: jax.Array, dirs: jax.Array):
+    """Casts rays from `origin` (3,) along unit `dirs` (R, 3), world frame.
+
+    Returns rgb float32 (R, 3) in [0, 1], dist float32 (R,) with -1 for no hit, the first hit's
+    geom int32 (R,) and the first opaque geom int32 (R,), -1 for none.
+    """
+    t_opaque, g_opaque = _nearest(r.opaque, data, origin, dirs)
+    colour = _shade(r, _normal(r, data, origin, dirs, t_opaque, g_opaque), dirs, g_opaque)
+    t_first, g_first = t_opaque, g_opaque
+    if r.translucent:
+        t_glass, g_glass = _nearest(r.translucent, data, origin, dirs)
+        glass = _shade(r, _normal(r, data, origin, dirs, t_glass, g_glass), dirs, g_glass)
+        in_front = t_glass < t_opaque
+        alpha = jnp.where(in_front, jnp.asarray(r.geom_alpha)[jnp.maximum(g_glass, 0)], 0.0)
+        colour = alpha[:, None] * glass + (1.0 - alpha[:, None]) * colour
+        t_first = jnp.where(in_front, t_glass, t_opaque)
+        g_first = jnp.where(in_front, g_glass, g_opaque)
+    dist = jnp.where(g_first >= 0, t_first, -1.0)
+    return colour, dist, g_first, g_opaque
+
+
+def render(r: Renderer, data: mjx.Data, camera: str) -> Frame:
+    """Renders one camera of one world. Vmap over worlds for a batch."""
+    k = r.cameras.index(camera)
+    cam = int(r.cam_ids[k])
+    origin, cam_mat = data.cam_xpos[cam], data.cam_xmat[cam]
+    dirs = jnp.asarray(r.ray_dirs_cam[k]) @ cam_mat.T  # camera frame -> world
+    colour, dist, geom, opaque = cast(r, data, origin, dirs)
+    shape = (r.height, r.width)
+    rgb = jnp.round(colour * 255.0).astype(jnp.uint8).reshape(*shape, 3)
+    return Frame(rgb, dist.reshape(shape), geom.reshape(shape), opaque.reshape(shape))
+
+
+def render_rgb(r: Renderer, data: mjx.Data) -> dict[str, jax.Array]:
+    """uint8 (H, W, 3) images of every camera of `r`, keyed by camera name (one world)."""
+    return {name: render(r, data, name).rgb for name in r.cameras}
+
+
+def pose_data(m: mjx.Model, template: mjx.Data, qpos: jax.Array) -> mjx.Data:
+    """Geom and camera poses at `qpos`, from a JAX-impl model and a data of it.
+
+    Rendering needs only kinematics and camlight; computing them from qpos keeps images exact for
+    the post-step state and independent of the implementation that stepped the physics.
+    """
+    d = mjx.kinematics(m, template.replace(qpos=qpos))
+    return mjx.camlight(m, d)

@@ -1,0 +1,262 @@
+"""The JAX ray caster: agreement with MuJoCo C's mj_ray, camera behaviour, jit hygiene, env obs."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from iil_jax.envs import BatchEnv, EnvConfig, WindowInsertionEnv, render, scene
+from iil_jax.envs.window_insertion import IMAGE_SHAPE, PROPRIO_DIM
+
+GEOMGROUP = np.array([1, 1, 1, 0, 0, 0], np.uint8)  # the renderer's default groups 0-2
+
+
+@pytest.fixture(scope="module")
+def world():
+    """Compiled scene, a 128x128 renderer and one jitted, vmapped pose+render of two worlds.
+
+    Every test renders pairs of worlds through this one function, so the file compiles the
+    renderer once; `assert_max_traces` makes any retrace fail.
+    """
+    m, info = scene.build()
+    mx = mjx.put_model(m)
+    template = mjx.make_data(mx)
+    r = render.Renderer.build(m, ("wrist", "side"), *IMAGE_SHAPE[:2])
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def frames(qpos):  # (2, nq) -> {camera: Frame with leading axis 2}
+        def one(q):
+            data = render.pose_data(mx, template, q)
+            return {cam: render.render(r, data, cam) for cam in r.cameras}
+
+        return jax.vmap(one)(qpos)
+
+    def call(*qpos):
+        out = frames(jnp.asarray(np.stack(qpos), jnp.float32))
+        return [jax.tree.map(lambda a, i=i: a[i], out) for i in range(len(qpos))]
+
+    return m, info, r, call
+
+
+def _qpos(m, info, panel_offset=(0.0, 0.0, 0.0), panel_quat=None, arm_offset=None):
+    """Arm at the staging configuration (plus `arm_offset`), panel at the staging pose + offset."""
+    q = m.qpos0.copy()
+    q[info.arm_qpos_adr] = info.q_staging + (0.0 if arm_offset is None else arm_offset)
+    pa = info.panel_qpos_adr
+    q[pa : pa + 3] = info.staging_pos + np.asarray(panel_offset)
+    q[pa + 3 : pa + 7] = info.seat_quat if panel_quat is None else panel_quat
+    return q
+
+
+def _mj_data(m, qpos):
+    d = mujoco.MjData(m)
+    d.qpos[:] = qpos
+    mujoco.mj_forward(m, d)
+    return d
+
+
+def _camera_dirs(m, d, cam, rows, cols, height, width):
+    """World view rays of pixels (rows, cols), written from MuJoCo's camera convention (-z forward,
+    y up, vertical fovy, pixel centres, row 0 at the top), independently of the renderer's code."""
+    c = m.cam(cam).id
+    f = 0.5 * height / np.tan(np.deg2rad(m.cam_fovy[c]) / 2.0)  # focal length in pixels
+    local = np.stack(
+        [(cols + 0.5 - width / 2.0) / f, (height / 2.0 - rows - 0.5) / f, -np.ones(len(rows))], 1
+    )
+    local /= np.linalg.norm(local, axis=1, keepdims=True)
+    return d.cam_xpos[c].copy(), local @ d.cam_xmat[c].reshape(3, 3).T
+
+
+def _mj_ray(m, d, origin, dirs):
+    gid = np.zeros(1, np.int32)
+    dist, geom = [], []
+    for v in dirs:
+        dist.append(mujoco.mj_ray(m, d, origin, v, GEOMGROUP, 1, -1, gid))
+        geom.append(gid[0])
+    return np.array(dist), np.array(geom)
+
+
+def test_depth_and_geom_id_match_mj_ray(world):
+    """Sampled pixels of both cameras at two poses: same geom as mj_ray, distance within 0.05 mm."""
+    m, info, r, frames = world
+    rng = np.random.default_rng(0)
+    # the second pose has arm and panel off nominal (panel off the cup: a harder picture)
+    quat = np.zeros(4)
+    mujoco.mju_mulQuat(quat, np.array([0.9990482, 0.0, 0.0, 0.0436194]), info.seat_quat)
+    arm = rng.uniform(-0.05, 0.05, 7)
+    poses = [_qpos(m, info), _qpos(m, info, (0.004, -0.003, 0.002), quat, arm)]
+    height, width = IMAGE_SHAPE[:2]
+    for qpos, out in zip(poses, frames(*poses), strict=True):
+        d = _mj_data(m, qpos)
+        for cam in r.cameras:
+            rows, cols = rng.integers(0, height, 300), rng.integers(0, width, 300)
+            origin, dirs = _camera_dirs(m, d, cam, rows, cols, height, width)
+            ref_dist, ref_geom = _mj_ray(m, d, origin, dirs)
+            geom = np.asarray(out[cam].geom_id)[rows, cols]
+            dist = np.asarray(out[cam].dist)[rows, cols]
+            same = geom == ref_geom
+            # float32 vs float64 can only flip pixels whose ray grazes a silhouette edge
+            assert same.mean() >= 0.99, f"{cam}: {np.flatnonzero(~same)}"
+            np.testing.assert_allclose(dist[same], ref_dist[same], atol=5e-5)
+            assert len(np.unique(ref_geom)) >= 3  # the samples see several geoms, not one wall
+
+
+def test_full_image_agrees_with_mj_ray_at_low_resolution():
+    """Every pixel of a 24x32 (H x W, non-square) image: exercises the aspect ratio and edges."""
+    m, info = scene.build()
+    qpos = _qpos(m, info, (0.0, 0.002, 0.0))
+    d = _mj_data(m, qpos)
+    mx = mjx.put_model(m)
+    data = render.pose_data(mx, mjx.make_data(mx), jnp.asarray(qpos, jnp.float32))
+    height, width = 24, 32
+    r = render.Renderer.build(m, ("wrist", "side"), height, width)
+    rows, cols = (a.ravel() for a in np.mgrid[:height, :width])
+    for cam in r.cameras:
+        out = render.render(r, data, cam)  # eager: a second compile would cost more here
+        origin, dirs = _camera_dirs(m, d, cam, rows, cols, height, width)
+        ref_dist, ref_geom = _mj_ray(m, d, origin, dirs)
+        geom, dist = np.asarray(out.geom_id).ravel(), np.asarray(out.dist).ravel()
+        same = geom == ref_geom
+        assert same.mean() >= 0.99
+        np.testing.assert_allclose(dist[same], ref_dist[same], atol=5e-5)
+        np.testing.assert_array_equal(ref_dist < 0, dist < 0)  # background where mj_ray misses
+
+
+def test_colours_come_from_the_model(world):
+    """Opaque geoms keep their rgba's hue under shading; the side view shows the buck's colour."""
+    m, info, _, frames = world
+    out = frames(_qpos(m, info), _qpos(m, info))[0]["side"]
+    jamb = m.geom("buck_left").id
+    pixels = np.asarray(out.rgb)[np.asarray(out.geom_id) == jamb].astype(float)
+    assert len(pixels) > 100
+    expected = m.geom_rgba[jamb, :3] / m.geom_rgba[jamb, 0]
+    ratios = pixels / pixels[:, :1]
+    np.testing.assert_allclose(ratios, np.broadcast_to(expected, ratios.shape), atol=0.02)
+    assert out.rgb.dtype == jnp.uint8 and out.rgb.shape == IMAGE_SHAPE
+
+
+def _project(m, d, cam, point, height, width):
+    """Pinhole projection of a world point to (row, col) in continuous pixel units."""
+    c = m.cam(cam).id
+    p = d.cam_xmat[c].reshape(3, 3).T @ (point - d.cam_xpos[c])
+    f = 0.5 * height / np.tan(np.deg2rad(m.cam_fovy[c]) / 2.0)
+    return height / 2.0 - f * p[1] / -p[2], width / 2.0 + f * p[0] / -p[2]
+
+
+def test_side_camera_resolves_the_gap_and_follows_the_panel(world):
+    """Side view, centre row: the panel edge sits left of the jamb with the dark stop between;
+    moving the panel 1 mm outwards (world -y) moves its edge right by the projected amount."""
+    m, info, _, frames = world
+    height, width = IMAGE_SHAPE[:2]
+    row = height // 2
+    poses = [_qpos(m, info, (0.0, dy, 0.0)) for dy in (0.0, -0.001)]
+    edges = []
+    for dy, qpos, out in zip((0.0, -0.001), poses, frames(*poses), strict=True):
+        geom = np.asarray(out["side"].geom_id)[row]
+        panel = np.flatnonzero(geom == info.panel_geom)
+        jamb = np.flatnonzero(geom == info.buck_geoms[0])
+        gap = geom[panel.max() + 1 : jamb.min()]
+        assert gap.size >= 3 and np.all(gap == info.buck_geoms[4])  # the stop, through the gap
+        # the silhouette is the panel's leading face's outer edge
+        half = info.panel_half_size
+        corner = info.staging_pos + np.array([half[2], -half[0] + dy, 0.0])
+        predicted = _project(m, _mj_data(m, qpos), "side", corner, height, width)[1]
+        edges.append((panel.max() + 1, predicted))
+    (col0, pred0), (col1, pred1) = edges
+    assert pred1 - pred0 > 2.0  # 1 mm is several pixels at this camera
+    assert abs((col1 - col0) - (pred1 - pred0)) <= 1.0
+    assert abs(col0 - pred0) <= 1.0
+
+
+def test_wrist_camera_sees_the_panel_move_along_the_axis(world):
+    """Panel pushed 5 mm along the insertion axis (off the cup): every wrist pixel that sees the
+    panel's back face sees it 5 mm / cos(angle to the axis) farther."""
+    m, info, _, frames = world
+    axis = info.insertion_axis
+    before, after = (f["wrist"] for f in frames(_qpos(m, info), _qpos(m, info, 0.005 * axis)))
+    height, width = IMAGE_SHAPE[:2]
+    rows, cols = (a.ravel() for a in np.mgrid[:height, :width])
+    _, dirs = _camera_dirs(m, _mj_data(m, _qpos(m, info)), "wrist", rows, cols, height, width)
+    cos = (dirs @ axis).reshape(height, width)
+    panel = (np.asarray(before.geom_id) == info.panel_geom) & (
+        np.asarray(after.geom_id) == info.panel_geom
+    )
+    assert panel.mean() > 0.5  # the panel fills most of the wrist view
+    delta = np.asarray(after.dist - before.dist)[panel]
+    np.testing.assert_allclose(delta, 0.005 / cos[panel], atol=5e-5)
+    # (its colour rightly stays: a glass plane slid along its normal looks the same)
+
+
+def _moved_arm(m, info, dy):
+    """qpos with the suction face and panel moved by dy along world y (IK from staging)."""
+    partial = {"arm_qpos_adr": info.arm_qpos_adr, "arm_dof_adr": info.arm_dof_adr}
+    partial["tcp"] = info.tcp_site
+    target = info.staging_pos - info.insertion_axis * info.grasp_offset + np.array([0, dy, 0])
+    q_arm = scene._solve_ik(m, partial, target, info.seat_quat, info.q_staging)
+    return _qpos(m, info, (0.0, dy, 0.0), arm_offset=q_arm - info.q_staging)
+
+
+def test_wrist_camera_follows_the_arm(world):
+    """Arm and panel moved 10 mm along world +y: through the glass, the left jamb's inner edge
+    moves in the wrist image to where the pinhole projection of that edge says it goes."""
+    m, info, _, frames = world
+    height, width = IMAGE_SHAPE[:2]
+    row = height // 2
+    jamb = info.buck_geoms[0]
+    poses = [_moved_arm(m, info, dy) for dy in (0.0, 0.01)]
+    cols, predicted = [], []
+    for qpos, out in zip(poses, frames(*poses), strict=True):
+        seen = np.flatnonzero(np.asarray(out["wrist"].opaque_id)[row] == jamb)
+        cols.append(seen.min())  # innermost jamb pixel: where its inner face meets the stop
+        # that edge is the vertical line (back of the jamb, inner face); its column on this row
+        # from the projection of two of its points
+        d = _mj_data(m, qpos)
+        x = d.geom_xpos[jamb][0] + m.geom_size[jamb][0]
+        y = d.geom_xpos[jamb][1] + m.geom_size[jamb][1]
+        (r1, c1), (r2, c2) = (
+            _project(m, d, "wrist", np.array([x, y, z]), height, width) for z in (0.5, 0.7)
+        )
+        predicted.append(c1 + (c2 - c1) * (row + 0.5 - r1) / (r2 - r1))
+    assert predicted[1] - predicted[0] > 1.5  # the camera moved with the arm
+    for col, pred in zip(cols, predicted, strict=True):
+        assert pred - 1.0 <= col <= pred + 1.0
+
+
+def test_jits_once_vmaps_and_is_deterministic(world):
+    """The shared vmapped program (one trace, enforced) is bit-identical on reruns, follows its
+    inputs' order, and matches an unbatched render of one world."""
+    m, info, r, frames = world
+    poses = [_qpos(m, info), _moved_arm(m, info, 0.01)]
+    first, again, swapped = frames(*poses), frames(*poses), frames(*poses[::-1])
+    mx = mjx.put_model(m)
+    single = render.pose_data(mx, mjx.make_data(mx), jnp.asarray(poses[1], jnp.float32))
+    for cam in r.cameras:
+        a, b = np.asarray(first[0][cam].rgb), np.asarray(first[1][cam].rgb)
+        assert a.shape == IMAGE_SHAPE and a.dtype == np.uint8
+        np.testing.assert_array_equal(a, np.asarray(again[0][cam].rgb))
+        np.testing.assert_array_equal(a, np.asarray(swapped[1][cam].rgb))
+        assert not np.array_equal(a, b)
+        # an unbatched (here eager) program may round the last bit of a shade differently
+        alone = np.asarray(render.render(r, single, cam).rgb, int)
+        assert np.abs(b.astype(int) - alone).max() <= 1
+
+
+def test_pixels_env_reset_and_step_shapes():
+    """obs_mode='pixels' through BatchEnv: uint8 camera images next to the proprio vector."""
+    env = WindowInsertionEnv(EnvConfig(obs_mode="pixels", num_envs=2))
+    batch = BatchEnv(env)
+    state = jax.jit(batch.reset)(jax.random.key(0))
+    state = jax.jit(batch.step)(state, jnp.zeros((2, 7)).at[:, 6].set(1.0))
+    spec = env.observation_spec()
+    assert set(state.obs) == set(spec) == {"proprio", "wrist", "side"}
+    for key, (shape, dtype) in spec.items():
+        assert state.obs[key].shape == (2, *shape) and state.obs[key].dtype == dtype
+    assert state.obs["proprio"].shape[-1] == PROPRIO_DIM
+    assert int(np.asarray(state.obs["wrist"]).std()) > 0 and np.asarray(state.obs["side"]).max() > 0
+    chex.assert_tree_all_finite(state.obs["proprio"])
