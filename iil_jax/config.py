@@ -182,7 +182,10 @@ class TrainConfig:
     eval_every: int = 10  # epochs between evaluations (0: only at the end)
     eval_episodes: int = 32  # held-out episodes per evaluation
     eval_seed: int = 1_000_003  # evaluation key, distinct from every training key
-    checkpoint_every: int = 10  # epochs between checkpoints (0: only at the end)
+    checkpoint_every: int = 10  # epochs between checkpoints (0: only after BC and at the end)
+    checkpoint_buffer: bool = True  # keep the online buffer in checkpoints: an exact resume
+    time_limit_min: float = 0.0  # stop Stage III (checkpoint, final eval) after this many minutes
+    # of wall-clock, compilation included (0: no limit)
     run_dir: str = "runs"  # outputs go to run_dir/<method>-seed<seed>-<time>
 
     def validate(self) -> None:
@@ -192,6 +195,8 @@ class TrainConfig:
         for key in positive:
             if getattr(self, key) < 1:
                 raise ValueError(f"{key} must be >= 1, got {getattr(self, key)!r}")
+        if self.time_limit_min < 0:
+            raise ValueError(f"time_limit_min must be >= 0, got {self.time_limit_min!r}")
         for key in (
             "bc_steps",
             "warmup_steps",

@@ -26,34 +26,74 @@ def _scalar(v: Any) -> float | int | str:
 class RunLogger:
     """Writes every logged row to `run_dir/metrics.jsonl`; `close()` adds the CSV and plots."""
 
-    def __init__(self, run_dir: Path, quiet: bool = False):
+    def __init__(self, run_dir: Path, quiet: bool = False, resume: bool = False):
         self.run_dir = Path(run_dir)
+        path = self.run_dir / "metrics.jsonl"
         self.rows: list[dict[str, Any]] = []
-        self._jsonl = (self.run_dir / "metrics.jsonl").open("a")
+        if resume and path.is_file():
+            self.rows = [json.loads(line) for line in path.read_text().splitlines() if line]
+        self._jsonl = path.open("a")
         self._start = time.perf_counter()
-        self._takeover_s = 0.0
+        self._elapsed_before = 0.0  # time of the run's earlier sessions (resume)
+        self._takeover_s: dict[int, float] = {}  # per seed
         self._quiet = quiet
+
+    def state_dict(self) -> dict[str, Any]:
+        """What a checkpoint keeps of the logger: rows written so far and running totals."""
+        return {
+            "rows": len(self.rows),
+            "elapsed_s": self._elapsed(),
+            "takeover_s": {str(k): v for k, v in self._takeover_s.items()},
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Rewinds to a checkpoint: rows logged after it (by a killed run) are dropped, since
+        the resumed run logs those epochs again."""
+        self.rows = self.rows[: state["rows"]]
+        self._jsonl.close()
+        with (self.run_dir / "metrics.jsonl").open("w") as f:
+            f.writelines(json.dumps(r) + "\n" for r in self.rows)
+        self._jsonl = (self.run_dir / "metrics.jsonl").open("a")
+        self._elapsed_before = state["elapsed_s"]
+        self._start = time.perf_counter()
+        self._takeover_s = {int(k): v for k, v in state["takeover_s"].items()}
+
+    def _elapsed(self) -> float:
+        return self._elapsed_before + time.perf_counter() - self._start
+
+    @property
+    def elapsed_s(self) -> float:
+        """Wall-clock seconds of the run so far, over all its sessions."""
+        return self._elapsed()
 
     def console(self, text: str) -> None:
         if not self._quiet:
             print(text, flush=True)
 
-    def log(self, step: int, metrics: dict[str, Any], stage: str) -> None:
+    def log(self, step: int, metrics: dict[str, Any], stage: str, seed: int = 0) -> dict:
         row = {
             "step": int(step),
             "stage": stage,
-            "time/elapsed_s": time.perf_counter() - self._start,
+            "seed": int(seed),
+            "time/elapsed_s": self._elapsed(),
         }
         row.update({k: _scalar(v) for k, v in metrics.items()})
         self.rows.append(row)
         self._jsonl.write(json.dumps(row) + "\n")
         self._jsonl.flush()
         if "eval/success_rate" in row:
-            self.console(
-                f"[{stage:>8s}] step {step:>9,d}  eval success {row['eval/success_rate']:6.1%}"
-                f"  (95% CI {row['eval/success_ci_low']:.0%}-{row['eval/success_ci_high']:.0%},"
-                f" {row['eval/episodes']} episodes)"
+            failures = ", ".join(
+                f"{k.split('/')[-1]} {v}"
+                for k, v in row.items()
+                if k.startswith("eval/failure/") and v
             )
+            self.console(
+                f"[{stage:>8s}] seed {seed} step {step:>9,d}  eval success "
+                f"{row['eval/success_rate']:6.1%}  (95% CI {row['eval/success_ci_low']:.0%}-"
+                f"{row['eval/success_ci_high']:.0%}, {row['eval/episodes']} episodes)"
+                + (f"  failures: {failures}" if failures else "")
+            )
+        return row
 
     def log_collect(
         self,
@@ -62,39 +102,41 @@ class RunLogger:
         control_dt: float,
         stage: str,
         extra: dict[str, Any] | None = None,
-        progress: tuple[int, int] | None = None,
-    ) -> None:
-        """Summarises a collection epoch's per-step records ((T, B) arrays)."""
+        seed: int = 0,
+    ) -> dict:
+        """Summarises a collection epoch's per-step records ((T, B) arrays); returns the row."""
         done = out["done"].astype(bool)
         episodes = int(done.sum())
         takeover = float(out["intervened"].sum()) * control_dt
-        self._takeover_s += takeover
+        self._takeover_s[seed] = self._takeover_s.get(seed, 0.0) + takeover
         metrics = {
             "train/episodes": episodes,
             "train/success_rate": float(out["success"][done].mean()) if episodes else math.nan,
             "train/reward": float(out["reward"].mean()),
             "installer/intervention_rate": float(out["intervened"].mean()),
             "installer/takeover_s": takeover,
-            "installer/cumulative_takeover_s": self._takeover_s,
+            "installer/cumulative_takeover_s": self._takeover_s[seed],
             "env/diverged": int(out["diverged"].sum()),
         }
         for k, v in out.items():
             if k.startswith("installer/"):
                 metrics[k] = float(np.mean(v))
         metrics.update(extra or {})
-        self.log(step, metrics, stage)
-        if progress:
-            epoch, total = progress
-            elapsed = time.perf_counter() - self._start
-            rate = metrics.get("time/env_steps_per_s", float("nan"))
-            eta = elapsed / epoch * (total - epoch)
-            sr = metrics["train/success_rate"]
-            self.console(
-                f"[{stage:>8s}] epoch {epoch:>4d}/{total}  step {step:>9,d}  "
-                f"train success {sr:6.1%}  interventions "
-                f"{metrics['installer/intervention_rate']:5.1%}  {rate:8,.0f} steps/s  "
-                f"ETA {eta / 60:5.1f} min"
-            )
+        return self.log(step, metrics, stage, seed)
+
+    def progress(self, stage: str, epoch: int, total: int, step: int, rows: list[dict]) -> None:
+        """One live line per epoch: steps, success and intervention rate (mean over seeds),
+        throughput and the time left."""
+        mean = lambda k: float(np.nanmean([r[k] for r in rows])) if rows else math.nan
+        elapsed = self._elapsed()
+        eta = elapsed / max(epoch, 1) * (total - epoch)
+        with np.errstate(all="ignore"):
+            sr = mean("train/success_rate")
+        self.console(
+            f"[{stage:>8s}] epoch {epoch:>4d}/{total}  step {step:>9,d}  "
+            f"train success {sr:6.1%}  interventions {mean('installer/intervention_rate'):5.1%}  "
+            f"{mean('time/env_steps_per_s'):8,.0f} steps/s  ETA {eta / 60:5.1f} min"
+        )
 
     def close(self) -> None:
         self._jsonl.close()

@@ -4,21 +4,26 @@
     Stage II   non-updating warm-up: the agent acts, the online buffer fills, no gradient step
     Stage III  online learning with control sharing, 50/50 offline/online batches
 
-Every phase is one jitted program: a scanned collection epoch (batched envs, the agent's chunk
-execution, the installer), a scanned block of updates, a batched evaluation. The Python loop
-below only logs, evaluates and checkpoints.
+Every phase is one jitted program: Stage I (demonstrations into the offline buffer), a scanned
+collection epoch (batched envs, the agent's chunk execution, the installer), a scanned block of
+updates, a batched evaluation. The Python loop below only logs, evaluates and checkpoints.
+With several seeds every phase is vmapped over a leading seed axis of the whole training state.
 
     python -m iil_jax.train                                # small CPU default (configs/default)
     python -m iil_jax.train --config configs/qc_fql.yaml --set env.num_envs=4096
+    python -m iil_jax.train --seeds 0,1,2,3,4              # five seeds in one program
+    python -m iil_jax.train --resume runs/qc_fql-seed0-... # continue from the last checkpoint
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
 import time
+import types
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +33,7 @@ import numpy as np
 import yaml
 from flax import struct
 
+from iil_jax import checkpoint, evaluation
 from iil_jax import config as config_lib
 from iil_jax.agents import FlowBCAgent, QCFQLAgent, SACAgent
 from iil_jax.data import replay
@@ -63,24 +69,35 @@ class Collector:
     queue: sharing.ChunkQueue
 
 
-def make_train(cfg: config_lib.Config):
-    """Builds the jitted phases for one config. Returns a namespace of pure functions."""
+@struct.dataclass
+class RunState:
+    """Everything but the agent that a resumed run needs: buffers and the collector."""
+
+    offline: replay.ReplayBuffer
+    online: replay.ReplayBuffer
+    collector: Collector
+
+
+def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
+    """The protocol's phases as pure functions of one seed (jitted/vmapped by `make_train`)."""
     env = WindowInsertionEnv(cfg.env)
     benv = BatchEnv(env)
     installer = Installer.make(env, cfg.installer)
     h = chunk_horizon(cfg)
     gamma = discount(cfg)
-    batch_size = cfg.agent.batch_size if hasattr(cfg.agent, "batch_size") else 256
+    batch_size = (cfg.agent.policy if hasattr(cfg.agent, "policy") else cfg.agent).batch_size
     control = sharing.ControlSharing(installer, benv)
     agent_cls = AGENTS[cfg.method["agent"]]
+    b = benv.num_envs
+    demo_steps = math.ceil(cfg.train.num_demos / b) * cfg.env.horizon
 
     def init(key: jax.Array):
+        """-> (agent, online buffer, collector) for one seed."""
         key_share, key_agent = jax.random.split(key)
         # the installer watches from the start; it may take over only in Stage III epochs of
         # methods with interventions (`collect`'s `share_on`)
-        share = control.reset(key_share, enabled=jnp.zeros((benv.num_envs,), bool))
+        share = control.reset(key_share, enabled=jnp.zeros((b,), bool))
         agent = agent_cls.create(key_agent, share.env.obs, ACTION_DIM, cfg.agent)
-        b = benv.num_envs
         example = {
             "obs": share.env.obs,
             "action": jnp.zeros((b, ACTION_DIM)),
@@ -93,14 +110,21 @@ def make_train(cfg: config_lib.Config):
         online = replay.init(example, cfg.train.buffer_capacity)
         return agent, online, Collector(share=share, queue=sharing.ChunkQueue.empty(b, h))
 
-    def demonstrations(key: jax.Array, steps: int):
-        """Stage I data: the expert alone, `steps` lockstep steps, as a [T, B] transition set."""
+    def stage_one(key: jax.Array):
+        """Stage I data: the expert alone for `demo_steps` lockstep steps -> offline buffer."""
         carry = init_carry(installer, benv, key)
-        _, rec = expert_rollout(installer, benv, carry, steps)
+        _, rec = expert_rollout(installer, benv, carry, demo_steps)
         keys = ("obs", "action", "reward", "terminated", "truncated", "next_obs")
         trans = {k: rec[k] for k in keys}
         trans["intervened"] = jnp.zeros_like(rec["terminated"])  # demos are not takeovers
-        return {"transitions": trans, "success": rec["success"]}
+        offline = replay.init(jax.tree.map(lambda x: x[0], trans), demo_steps * b)
+        offline = replay.insert_sequence(offline, trans)
+        stats = {
+            "train/demo_episodes_seated": jnp.sum(rec["success"]),
+            "train/demo_episodes": jnp.sum(rec["terminated"] | rec["truncated"]),
+            "train/demo_transitions": jnp.asarray(demo_steps * b),
+        }
+        return offline, stats
 
     def collect(agent, buffer, collector: Collector, key: jax.Array, steps: int, share_on):
         """`steps` lockstep control steps: the agent's chunks, the installer's takeovers, inserts.
@@ -117,8 +141,9 @@ def make_train(cfg: config_lib.Config):
             action, queue, _ = sharing.next_chunk_action(queue, fresh, ss.agent_must_replan)
             ss, out = control.step(ss, action)
             trans = out["transition"]
-            # the executed (installer's, where it drove) action is what is stored
-            buf = replay.insert(buf, trans)
+            # the executed (installer's, where it drove) action is what is stored; a diverged
+            # step keeps its row but never serves as a TD target (its successor is invalid)
+            buf = replay.insert(buf, trans, next_valid=ss.env.info["diverged"] == 0)
             rec = {
                 "done": out["done"],
                 "success": trans["terminated"] & (trans["reward"] > 0),
@@ -201,135 +226,256 @@ def make_train(cfg: config_lib.Config):
             "info": {k: state.info[k] for k in ("terminated", "truncated", "diverged")},
         }
 
-    return dict(
+    return types.SimpleNamespace(
         env=env,
         batch_env=benv,
         installer=installer,
         horizon=h,
         gamma=gamma,
-        init=jax.jit(init),
-        demonstrations=jax.jit(demonstrations, static_argnums=1),
-        collect=jax.jit(collect, static_argnums=4),
-        update=jax.jit(update, static_argnums=(4, 5)),
-        evaluate=jax.jit(evaluate),
+        demo_steps=demo_steps,
+        init=init,
+        stage_one=stage_one,
+        collect=collect,
+        update=update,
+        evaluate=evaluate,
     )
 
 
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+@functools.lru_cache(maxsize=4)
+def make_train(cfg: config_lib.Config, num_seeds: int = 1) -> types.SimpleNamespace:
+    """The jitted phases for one config (cached: a resumed or repeated run compiles nothing new).
+
+    With `num_seeds > 1` every argument but the static ones and the evaluation key carries a
+    leading seed axis: the whole training state is vmapped, so S seeds train in one program."""
+    if num_seeds > 1 and cfg.env.impl == "warp":
+        # Warp keeps contact buffers shared by all worlds of one model; a vmapped seed axis over
+        # them is not supported by MJX
+        raise config_lib.ConfigError(
+            "--seeds with env.impl='warp' is not supported (Warp's contact buffers cannot be "
+            "vmapped); use env.impl=jax or one seed per run"
+        )
+    p = _pure_phases(cfg)
+    phases = types.SimpleNamespace(**vars(p))
+    if num_seeds == 1:
+        phases.init = jax.jit(p.init)
+        phases.stage_one = jax.jit(p.stage_one)
+        phases.collect = jax.jit(p.collect, static_argnums=4)
+        phases.update = jax.jit(p.update, static_argnums=(4, 5))
+        phases.evaluate = jax.jit(p.evaluate)
+    else:
+        phases.init = jax.jit(jax.vmap(p.init))
+        phases.stage_one = jax.jit(jax.vmap(p.stage_one))
+        phases.collect = jax.jit(
+            jax.vmap(p.collect, in_axes=(0, 0, 0, 0, None, None)), static_argnums=4
+        )
+        phases.update = jax.jit(
+            jax.vmap(p.update, in_axes=(0, 0, 0, 0, None, None)), static_argnums=(4, 5)
+        )
+        # every seed is judged on the same held-out episodes
+        phases.evaluate = jax.jit(jax.vmap(p.evaluate, in_axes=(0, None)))
+    phases.num_seeds = num_seeds
+    return phases
 
 
-def demos_to_buffer(demo_out: dict, capacity: int | None = None):
-    """Stage I transitions ([T, B] leaves) into an offline replay buffer."""
-    trans = demo_out["transitions"]
-    t, b = np.shape(trans["reward"])
-    buf = replay.init(jax.tree.map(lambda x: x[0], trans), capacity or t * b)
-    return replay.insert_sequence(buf, trans)
+def seed_keys(seeds: tuple[int, ...]) -> jax.Array:
+    """One root key per seed: a scalar key for one seed, stacked `[S]` keys for a sweep."""
+    keys = [jax.random.key(s) for s in seeds]
+    return keys[0] if len(keys) == 1 else jnp.stack(keys)
 
 
-def run(cfg: config_lib.Config, logger: RunLogger) -> dict[str, Any]:
-    """Runs the protocol for `cfg`; returns the final evaluation."""
-    phases = make_train(cfg)
-    tc = cfg.train
-    b = phases["batch_env"].num_envs
-    key = jax.random.key(tc.seed)
-    key_init, key_demo, key_train = jax.random.split(key, 3)
-    eval_key = jax.random.key(tc.eval_seed)
+def _split(keys: jax.Array, n: int) -> tuple[jax.Array, ...]:
+    """`jax.random.split` over an optional leading seed axis -> n keys (each `[S]` or scalar)."""
+    if keys.ndim == 0:
+        return tuple(jax.random.split(keys, n))
+    out = jax.vmap(lambda k: jax.random.split(k, n))(keys)
+    return tuple(out[:, i] for i in range(n))
 
-    agent, online, collector = phases["init"](key_init)
-    env_steps = 0
 
-    def evaluate(tag: str) -> dict:
-        t0 = time.perf_counter()
-        out = jax.device_get(phases["evaluate"](agent, eval_key))
-        n = len(out["success"])
-        k = int(out["success"].sum())
-        lo, hi = wilson_interval(k, n)
-        seated_steps = out["steps"][out["success"]]
-        row = {
-            "eval/success_rate": k / n,
-            "eval/success_ci_low": lo,
-            "eval/success_ci_high": hi,
-            "eval/episodes": n,
-            "eval/time_to_seat_s": float(np.median(seated_steps) * cfg.env.control_dt)
-            if k
-            else float("nan"),
-            "time/eval_s": time.perf_counter() - t0,
-        }
-        logger.log(env_steps, row, stage=tag)
-        return row
-
-    # ---------------------------------------------------------------- Stage I
-    t0 = time.perf_counter()
-    demo_steps = math.ceil(tc.num_demos / b) * cfg.env.horizon
-    demo_out = jax.device_get(phases["demonstrations"](key_demo, demo_steps))
-    offline = demos_to_buffer(demo_out)
-    n_demo = int(demo_out["transitions"]["terminated"].sum())
-    logger.log(
-        0,
-        {
-            "train/demo_episodes_seated": n_demo,
-            "train/demo_transitions": int(np.size(demo_out["transitions"]["reward"])),
-            "time/demos_s": time.perf_counter() - t0,
-        },
-        stage="demos",
+def _fold(keys: jax.Array, i: int) -> jax.Array:
+    return (
+        jax.random.fold_in(keys, i)
+        if keys.ndim == 0
+        else jax.vmap(jax.random.fold_in, (0, None))(keys, i)
     )
-    key_train, key_bc = jax.random.split(key_train)
-    if tc.bc_steps:
-        t0 = time.perf_counter()
-        agent, info = phases["update"](agent, offline, online, key_bc, tc.bc_steps, True)
-        logger.log(0, {**jax.device_get(info), "time/bc_s": time.perf_counter() - t0}, stage="bc")
-    final = evaluate("after_bc")
+
+
+def abstract_train_state(cfg: config_lib.Config, num_seeds: int = 1) -> tuple[Any, RunState]:
+    """Shapes and dtypes of (agent, RunState) for `cfg`, without running anything."""
+    p = _pure_phases(cfg)
+
+    def build(key):
+        agent, online, collector = p.init(key)
+        offline, _ = p.stage_one(key)
+        return agent, RunState(offline=offline, online=online, collector=collector)
+
+    if num_seeds > 1:
+        build = jax.vmap(build)
+    return jax.eval_shape(build, seed_keys(tuple(range(num_seeds))))
+
+
+def _seed_slice(tree: Any, i: int, num_seeds: int) -> Any:
+    return tree if num_seeds == 1 else jax.tree.map(lambda x: x[i], tree)
+
+
+def epochs_of(cfg: config_lib.Config) -> tuple[int, int]:
+    """(warm-up epochs, online epochs) of the protocol; 0 online epochs for offline methods."""
+    tc, b = cfg.train, cfg.env.num_envs
     if not cfg.method["online"]:
-        return final
+        return 0, 0
+    warm = math.ceil(tc.warmup_steps / (b * tc.steps_per_epoch))
+    return warm, math.ceil(tc.online_steps / (b * tc.steps_per_epoch))
 
-    # ---------------------------------------------------------------- Stage II (no updates)
-    warm_epochs = math.ceil(tc.warmup_steps / (b * tc.steps_per_epoch))
-    for _ in range(warm_epochs):
-        key_train, key_c = jax.random.split(key_train)
-        online, collector, out = phases["collect"](
-            agent, online, collector, key_c, tc.steps_per_epoch, jnp.asarray(False)
-        )
-        env_steps += b * tc.steps_per_epoch
-        logger.log_collect(env_steps, jax.device_get(out), cfg.env.control_dt, stage="warmup",
-                           extra={"train/gradient_steps": int(agent.step)})
 
-    # ---------------------------------------------------------------- Stage III
-    epochs = math.ceil(tc.online_steps / (b * tc.steps_per_epoch))
-    for epoch in range(1, epochs + 1):
+def run(
+    cfg: config_lib.Config,
+    logger: RunLogger,
+    seeds: tuple[int, ...] | None = None,
+    resume: bool = False,
+) -> list[dict[str, Any]]:
+    """Runs the protocol for `cfg` (and each seed); returns each seed's final evaluation row.
+
+    With `resume`, continues from the last checkpoint in `logger.run_dir`."""
+    seeds = tuple(seeds or (cfg.train.seed,))
+    s = len(seeds)
+    phases = make_train(cfg, s)
+    tc = cfg.train
+    b = phases.batch_env.num_envs
+    full_depth = float(phases.installer.geom.full_depth)
+    key_init, key_demo, key_train = _split(seed_keys(seeds), 3)
+    eval_key = jax.random.key(tc.eval_seed)
+    warm_epochs, online_epochs = epochs_of(cfg)
+    total = warm_epochs + online_epochs
+    mngr = checkpoint.manager(Path(logger.run_dir) / checkpoint.CHECKPOINT_DIR)
+
+    def evaluate(agent, env_steps: int, tag: str) -> list[dict]:
         t0 = time.perf_counter()
-        key_train, key_c, key_u = jax.random.split(key_train, 3)
-        online, collector, out = phases["collect"](
-            agent,
-            online,
-            collector,
-            key_c,
-            tc.steps_per_epoch,
-            jnp.asarray(cfg.method["interventions"]),
+        out = jax.device_get(phases.evaluate(agent, eval_key))
+        rows = []
+        for i, seed in enumerate(seeds):
+            row = evaluation.summarise(_seed_slice(out, i, s), full_depth, cfg.env.control_dt)
+            row["time/eval_s"] = time.perf_counter() - t0
+            logger.log(env_steps, row, stage=tag, seed=seed)
+            rows.append(row)
+        return rows
+
+    def save(agent, state: RunState, epoch: int, env_steps: int) -> None:
+        if not tc.checkpoint_buffer:
+            state = state.replace(online=None)
+        meta = {
+            "config": config_lib.to_dict(cfg),
+            "seeds": list(seeds),
+            "env_steps": env_steps,
+            "logger": logger.state_dict(),
+        }
+        checkpoint.save(mngr, epoch, agent, state, meta)
+
+    if resume:
+        abstract_agent, abstract_state = abstract_train_state(cfg, s)
+        if not tc.checkpoint_buffer:
+            abstract_state = abstract_state.replace(online=None)
+        agent, state, meta = checkpoint.restore(logger.run_dir, abstract_agent, abstract_state)
+        if meta["seeds"] != list(seeds):
+            raise checkpoint.CheckpointError(
+                f"{logger.run_dir}: checkpoint holds seeds {meta['seeds']}, asked for {list(seeds)}"
+            )
+        if state.online is None:  # saved without its online buffer: start a fresh one
+            _, online, _ = phases.init(key_init)
+            state = state.replace(online=online)
+        start, env_steps = meta["epoch"], meta["env_steps"]
+        logger.load_state_dict(meta["logger"])
+        logger.console(f"resumed from checkpoint {start} ({env_steps:,d} env steps)")
+    else:
+        # ------------------------------------------------------------ Stage I
+        t0 = time.perf_counter()
+        agent, online, collector = phases.init(key_init)
+        offline, stats = phases.stage_one(key_demo)
+        stats = jax.device_get(stats)
+        for i, seed in enumerate(seeds):
+            row = {**_seed_slice(stats, i, s), "time/demos_s": time.perf_counter() - t0}
+            logger.log(0, row, stage="demos", seed=seed)
+        state = RunState(offline=offline, online=online, collector=collector)
+        if tc.bc_steps:
+            t0 = time.perf_counter()
+            agent, info = phases.update(
+                agent, offline, online, _split(key_train, 2)[1], tc.bc_steps, True
+            )
+            info = jax.device_get(info)
+            for i, seed in enumerate(seeds):
+                row = {**_seed_slice(info, i, s), "time/bc_s": time.perf_counter() - t0}
+                row["train/gradient_steps"] = int(np.asarray(_seed_slice(agent.step, i, s)))
+                logger.log(0, row, stage="bc", seed=seed)
+        start, env_steps = 0, 0
+        if total:
+            evaluate(agent, 0, "after_bc")
+        save(agent, state, 0, 0)
+
+    # ---------------------------------------------------------------- Stages II and III
+    # epoch e's keys are folded from the seed's training key, so a resumed run draws exactly
+    # the keys the uninterrupted one would have
+    for epoch in range(start + 1, total + 1):
+        t0 = time.perf_counter()
+        key_c, key_u = _split(_fold(key_train, epoch), 2)
+        warm = epoch <= warm_epochs
+        share_on = jnp.asarray(cfg.method["interventions"] and not warm)
+        online, collector, out = phases.collect(
+            agent, state.online, state.collector, key_c, tc.steps_per_epoch, share_on
         )
-        agent, info = phases["update"](agent, offline, online, key_u, tc.updates_per_epoch, False)
+        state = state.replace(online=online, collector=collector)
+        info = {}
+        if not warm:  # Stage II takes no gradient step
+            agent, info = phases.update(
+                agent, state.offline, state.online, key_u, tc.updates_per_epoch, False
+            )
         env_steps += b * tc.steps_per_epoch
-        info = jax.device_get(info)
-        info["train/gradient_steps"] = int(agent.step)
-        info["time/env_steps_per_s"] = b * tc.steps_per_epoch / (time.perf_counter() - t0)
-        logger.log_collect(
-            env_steps,
-            jax.device_get(out),
-            cfg.env.control_dt,
-            stage="online",
-            extra=info,
-            progress=(epoch, epochs),
-        )
-        if tc.eval_every and epoch % tc.eval_every == 0 and epoch < epochs:
-            evaluate("online")
-    return evaluate("final")
+        out, info = jax.device_get((out, info))
+        rate = b * tc.steps_per_epoch / (time.perf_counter() - t0)
+        rows = []
+        for i, seed in enumerate(seeds):
+            extra = dict(_seed_slice(info, i, s))
+            extra["train/gradient_steps"] = int(np.asarray(_seed_slice(agent.step, i, s)))
+            extra["time/env_steps_per_s"] = rate
+            rows.append(
+                logger.log_collect(
+                    env_steps,
+                    _seed_slice(out, i, s),
+                    cfg.env.control_dt,
+                    stage="warmup" if warm else "online",
+                    extra=extra,
+                    seed=seed,
+                )
+            )
+        logger.progress("warmup" if warm else "online", epoch, total, env_steps, rows)
+        online_epoch = epoch - warm_epochs
+        if not warm and tc.eval_every and online_epoch % tc.eval_every == 0 and epoch < total:
+            evaluate(agent, env_steps, "online")
+        out_of_time = bool(tc.time_limit_min) and logger.elapsed_s > 60 * tc.time_limit_min
+        if (
+            epoch == total
+            or out_of_time
+            or (tc.checkpoint_every and epoch % tc.checkpoint_every == 0)
+        ):
+            save(agent, state, epoch, env_steps)
+        if out_of_time:
+            logger.console(f"time limit of {tc.time_limit_min} min reached after epoch {epoch}")
+            break
+    return evaluate(agent, env_steps, "final")
+
+
+def parse_seeds(text: str | None) -> tuple[int, ...] | None:
+    """'0,1,2' or '0-4' -> (0, 1, 2) / (0, 1, 2, 3, 4)."""
+    if text is None:
+        return None
+    try:
+        if "-" in text and "," not in text:
+            lo, hi = (int(v) for v in text.split("-"))
+            seeds = tuple(range(lo, hi + 1))
+        else:
+            seeds = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError as e:
+        raise config_lib.ConfigError(f"--seeds {text!r}: expected e.g. 0,1,2 or 0-4") from e
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise config_lib.ConfigError(f"--seeds {text!r}: need distinct seeds")
+    return seeds
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -341,6 +487,10 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         metavar="KEY=VALUE",
         help="overrides, e.g. --set agent.alpha=30 env.num_envs=4096",
+    )
+    p.add_argument("--seeds", default=None, help="train several seeds at once, e.g. 0,1,2 or 0-4")
+    p.add_argument(
+        "--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint"
     )
     p.add_argument(
         "--no-compile-cache",
@@ -354,27 +504,57 @@ def main(argv: list[str] | None = None) -> int:
         jax.config.update("jax_compilation_cache_dir", str(Path.home() / ".cache/iil_jax/xla"))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
     try:
-        cfg = config_lib.load_config(args.config or DEFAULT_CONFIG, args.set)
-    except config_lib.ConfigError as e:
-        print(f"config error: {e}", file=sys.stderr)
+        if args.resume:
+            if args.config or args.set or args.seeds:
+                raise config_lib.ConfigError(
+                    "--resume continues a run with its saved config and seeds; drop --config, "
+                    "--set and --seeds"
+                )
+            run_dir = Path(args.resume)
+            meta = checkpoint.read_meta(run_dir)
+            cfg = config_lib.build_config(meta["config"])
+            seeds = tuple(meta["seeds"])
+        else:
+            cfg = config_lib.load_config(args.config or DEFAULT_CONFIG, args.set)
+            seeds = parse_seeds(args.seeds) or (cfg.train.seed,)
+            if len(seeds) > 1:
+                make_train(cfg, len(seeds))  # rejects what a sweep cannot run, before any output
+    except (config_lib.ConfigError, checkpoint.CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    run_dir = Path(cfg.train.run_dir) / f"{cfg.train.method}-seed{cfg.train.seed}-{stamp}"
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.yaml").write_text(yaml.safe_dump(config_lib.to_dict(cfg), sort_keys=False))
-    logger = RunLogger(run_dir)
+    if not args.resume:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        tag = f"seed{seeds[0]}" if len(seeds) == 1 else f"seeds{seeds[0]}-{seeds[-1]}"
+        run_dir = Path(cfg.train.run_dir) / f"{cfg.train.method}-{tag}-{stamp}"
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.yaml").write_text(
+            yaml.safe_dump(config_lib.to_dict(cfg), sort_keys=False)
+        )
+    logger = RunLogger(run_dir, resume=bool(args.resume))
     logger.console(
-        f"run dir: {run_dir}  |  method {cfg.train.method}  |  "
+        f"run dir: {run_dir}  |  method {cfg.train.method}  |  seeds {list(seeds)}  |  "
         f"{cfg.env.num_envs} worlds on {jax.default_backend()}"
     )
-    final = run(cfg, logger)
-    logger.close()
-    (run_dir / "final_eval.json").write_text(json.dumps(final, indent=1))
-    logger.console(
-        f"final held-out success {final['eval/success_rate']:.1%} "
-        f"(95% CI {final['eval/success_ci_low']:.1%}-{final['eval/success_ci_high']:.1%}, "
-        f"{final['eval/episodes']} episodes)  ->  {run_dir}"
-    )
+    try:
+        finals = run(cfg, logger, seeds, resume=bool(args.resume))
+    except checkpoint.CheckpointError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    finally:
+        logger.close()
+    summary = {"seeds": list(seeds), "per_seed": finals}
+    if len(finals) > 1:
+        rates = np.array([f["eval/success_rate"] for f in finals])
+        summary["eval/success_rate_mean"] = float(rates.mean())
+        summary["eval/success_rate_std"] = float(rates.std(ddof=1))
+    (run_dir / "final_eval.json").write_text(json.dumps({**finals[0], **summary}, indent=1))
+    for seed, final in zip(seeds, finals, strict=True):
+        logger.console(
+            f"seed {seed}: final held-out success {final['eval/success_rate']:.1%} "
+            f"(95% CI {final['eval/success_ci_low']:.1%}-{final['eval/success_ci_high']:.1%}, "
+            f"{final['eval/episodes']} episodes)"
+        )
+    logger.console(f"outputs in {run_dir}")
     return 0
 
 

@@ -256,3 +256,29 @@ def test_insert_requires_next_obs():
     step = {k: v for k, v in step_of(history, 0).items() if k != "next_obs"}
     with pytest.raises(KeyError, match="next_obs"):
         replay.insert(buffer, step)
+
+
+def test_a_step_marked_invalid_is_never_bootstrapped_from():
+    """A diverged step (next_valid=False) ends its episode without a final frame: every chunk
+    ending there reports next_valid = 0, so no TD target uses the diverged state."""
+    b, horizon = 2, 3
+    step = {
+        "obs": {"state": jnp.zeros((b, 3))},
+        "action": jnp.zeros((b, 2)),
+        "reward": jnp.zeros(b),
+        "terminated": jnp.zeros(b, bool),
+        "truncated": jnp.zeros(b, bool),
+        "intervened": jnp.zeros(b, bool),
+        "next_obs": {"state": jnp.ones((b, 3))},
+    }
+    buffer = replay.init(step, 40)
+    for t in range(6):
+        ended = jnp.array([t == 4, t == 4])  # both worlds end at t = 4 (truncated) ...
+        s = {**step, "truncated": ended}
+        # ... world 0 because it diverged, world 1 at its time limit
+        buffer = replay.insert(buffer, s, next_valid=jnp.array([t != 4, True]))
+    # chunks starting at t = 2 end at t = 4; ages count back from the newest row (t = 5)
+    batch = replay.gather_chunks(buffer, jnp.array([3, 3]), jnp.array([0, 1]), horizon, 0.9)
+    np.testing.assert_array_equal(batch["valid"], [[1, 1, 1], [1, 1, 1]])
+    np.testing.assert_array_equal(batch["next_valid"], [0.0, 1.0])
+    np.testing.assert_array_equal(batch["bootstrap"], [0.0, 1.0])

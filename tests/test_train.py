@@ -5,10 +5,13 @@ from __future__ import annotations
 import json
 import math
 
+import jax
+import numpy as np
 import pytest
 
+from iil_jax import checkpoint, evaluation, train
 from iil_jax import config as config_lib
-from iil_jax import train
+from iil_jax.outputs import RunLogger
 
 TINY = [
     "train.num_demos=2",
@@ -59,29 +62,151 @@ def test_main_rejects_a_bad_config_before_compiling(capsys):
     assert "env.horizon" in capsys.readouterr().err
 
 
-@pytest.mark.slow  # ~5 min on 2 CPU cores: it compiles five MJX programs
-def test_tiny_end_to_end_run_writes_every_output(tmp_path):
-    """The full method (QC-FQL + interventions) through all three stages on a tiny config."""
-    code = train.main(["--no-compile-cache", "--set", *TINY, f"train.run_dir={tmp_path}"])
+def test_bad_seeds_and_resumes_are_rejected(tmp_path, capsys):
+    for seeds in ("0,0", "a,b", ""):
+        with pytest.raises(config_lib.ConfigError, match="--seeds"):
+            train.parse_seeds(seeds)
+    assert train.parse_seeds("0-3") == (0, 1, 2, 3)
+    assert train.main(["--seeds", "0,1", "--set", "env.impl=warp", "--no-compile-cache"]) == 2
+    assert "warp" in capsys.readouterr().err
+    assert train.main(["--resume", str(tmp_path), "--no-compile-cache"]) == 2
+    assert "no checkpoints found" in capsys.readouterr().err
+
+
+def _rows(run_dir):
+    """Logged rows without wall-clock fields (which legitimately differ run to run)."""
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rows]
+
+
+def _assert_rows_equal(a, b, rtol=0.0, atol=0.0):
+    assert len(a) == len(b)
+    for ra, rb in zip(a, b, strict=True):
+        assert ra.keys() == rb.keys(), (ra["stage"], ra.keys() ^ rb.keys())
+        for k in ra:
+            if isinstance(ra[k], float):
+                np.testing.assert_allclose(ra[k], rb[k], rtol=rtol, atol=atol, err_msg=k)
+            else:
+                assert ra[k] == rb[k], (k, ra["stage"])
+
+
+def _tiny_config(tmp_path, *extra):
+    return config_lib.load_config(
+        train.DEFAULT_CONFIG,
+        [*TINY, "train.online_steps=40", "train.checkpoint_every=1", *extra],
+    )
+
+
+@pytest.mark.slow  # ~5 min on 2 CPU cores (compiles the phases once; three runs reuse them)
+def test_a_killed_and_resumed_run_equals_an_uninterrupted_one(tmp_path, monkeypatch):
+    cfg = _tiny_config(tmp_path)  # 1 warm-up + 2 online epochs
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    for d in (whole, killed):
+        d.mkdir()
+    logger = RunLogger(whole, quiet=True)
+    final_whole = train.run(cfg, logger)
+    logger.close()
+
+    save = checkpoint.save
+
+    def save_then_die(mngr, epoch, *args, **kw):
+        save(mngr, epoch, *args, **kw)
+        if epoch == 2:  # killed right after the checkpoint of the first online epoch
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoint, "save", save_then_die)
+    logger = RunLogger(killed, quiet=True)
+    with pytest.raises(KeyboardInterrupt):
+        train.run(cfg, logger)
+    logger.close()
+    monkeypatch.undo()
+    # the killed process also logged nothing past its checkpoint here; a real kill may have:
+    # rows after the checkpoint are dropped on resume
+    with (killed / "metrics.jsonl").open("a") as f:
+        f.write(json.dumps({"step": 999, "stage": "online", "seed": 0}) + "\n")
+    logger = RunLogger(killed, quiet=True, resume=True)
+    final_resumed = train.run(cfg, logger, resume=True)
+    logger.close()
+    assert final_resumed == [{**final_whole[0], "time/eval_s": final_resumed[0]["time/eval_s"]}]
+    _assert_rows_equal(_rows(whole), _rows(killed))
+    # the trained agents are bitwise equal too
+    _, agent_whole = checkpoint.restore_agent(whole)
+    _, agent_resumed = checkpoint.restore_agent(killed)
+    for a, b in zip(
+        jax.tree.leaves(agent_whole.params), jax.tree.leaves(agent_resumed.params), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.slow  # ~8 min on 2 CPU cores: compiles the phases single and vmapped
+def test_two_vmapped_seeds_equal_the_seeds_run_one_by_one(tmp_path):
+    cfg = _tiny_config(tmp_path)
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    logger = RunLogger(sweep, quiet=True)
+    finals = train.run(cfg, logger, seeds=(0, 1))
+    logger.close()
+    swept = _rows(sweep)
+    for seed, final in zip((0, 1), finals, strict=True):
+        d = tmp_path / f"seed{seed}"
+        d.mkdir()
+        logger = RunLogger(d, quiet=True)
+        (single,) = train.run(cfg, logger, seeds=(seed,))
+        logger.close()
+        # vmapped XLA kernels may round differently from unbatched ones; contact-rich physics
+        # amplifies that a little over a short run
+        _assert_rows_equal([r for r in swept if r["seed"] == seed], _rows(d), rtol=1e-3, atol=1e-4)
+        assert single["eval/success_rate"] == final["eval/success_rate"]
+
+
+@pytest.mark.slow  # ~5 min per method on 2 CPU cores: each compiles its own MJX programs
+@pytest.mark.parametrize("method", list(config_lib.METHODS))
+def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method):
+    """Each Table 2 method's own config file through its stages on a tiny size."""
+    sizes = [o for o in TINY if not o.startswith("agent.")]
+    if method == "bc":
+        sizes += [f"agent.policy.{o[len('agent.') :]}" for o in TINY if o.startswith("agent.")]
+    elif method == "hil_serl":  # SAC: one width for actor and critics, and no BC stage
+        sizes = [o for o in sizes if o != "train.bc_steps=30"]
+        sizes += ["agent.hidden_dims=[32,32]", "agent.batch_size=16"]
+    else:
+        sizes += [o for o in TINY if o.startswith("agent.")]
+    code = train.main(
+        ["--no-compile-cache", "--config", f"configs/{method}.yaml", "--set", *sizes,
+         f"train.run_dir={tmp_path}"]
+    )  # fmt: skip
     assert code == 0
     (run_dir,) = list(tmp_path.iterdir())
     for name in ("config.yaml", "metrics.jsonl", "metrics.csv", "curves.png", "final_eval.json"):
         assert (run_dir / name).is_file(), name
+    assert checkpoint.read_meta(run_dir)["config"]["train"]["method"] == method
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     stages = {r["stage"] for r in rows}
-    assert {"demos", "bc", "after_bc", "warmup", "online", "final"} <= stages
-    # Stage II takes no gradient step: the counter stays at the BC stage's
-    for r in rows:
-        if r["stage"] == "warmup":
-            assert r["train/gradient_steps"] == 30
-    online = [r for r in rows if r["stage"] == "online"]
-    # Stage III: ceil(20 env steps / (2 worlds x 10 steps)) = 1 epoch of 5 updates
-    assert len(online) == 1 and online[-1]["train/gradient_steps"] == 30 + 5
+    online = config_lib.METHODS[method]["online"]
+    assert ({"demos", "bc", "after_bc", "warmup", "online", "final"} if online else
+            {"demos", "bc", "final"}) <= stages  # fmt: skip
     for r in rows:
         for k, v in r.items():
             if isinstance(v, float) and k not in ("train/success_rate", "eval/time_to_seat_s"):
                 assert math.isfinite(v), (k, r["stage"])
     final = json.loads((run_dir / "final_eval.json").read_text())
     assert 0.0 <= final["eval/success_rate"] <= 1.0
-    assert any(k.startswith("critic/") for k in online[-1])
-    assert any(k.startswith("installer/") for k in online[-1])
+    assert (
+        sum(final[f"eval/failure/{m}"] for m in evaluation.FAILURE_MODES)
+        + round(final["eval/success_rate"] * final["eval/episodes"])
+        == final["eval/episodes"]
+    )
+    if not online:
+        return
+    bc_steps = 0 if method == "hil_serl" else 30
+    # Stage II takes no gradient step: the counter stays at the BC stage's
+    for r in rows:
+        if r["stage"] == "warmup":
+            assert r["train/gradient_steps"] == bc_steps
+    online_rows = [r for r in rows if r["stage"] == "online"]
+    # Stage III: ceil(20 env steps / (2 worlds x 10 steps)) = 1 epoch of 5 updates
+    assert len(online_rows) == 1 and online_rows[-1]["train/gradient_steps"] == bc_steps + 5
+    assert any(k.startswith("critic/") for k in online_rows[-1])
+    assert any(k.startswith("installer/") for k in online_rows[-1])
+    if config_lib.METHODS[method]["interventions"] is False:
+        assert all(r["installer/intervention_rate"] == 0 for r in online_rows)

@@ -134,10 +134,17 @@ def init(
     )
 
 
-def insert(buffer: ReplayBuffer, transitions: Transition) -> ReplayBuffer:
-    """Write one lockstep step of ``B`` transitions (leaves ``[B, ...]``) at the write head."""
+def insert(
+    buffer: ReplayBuffer, transitions: Transition, next_valid: jax.Array | None = None
+) -> ReplayBuffer:
+    """Write one lockstep step of ``B`` transitions (leaves ``[B, ...]``) at the write head.
+
+    ``next_valid bool[B]`` (default all true) marks steps whose ``next_obs`` must never be
+    bootstrapped from, e.g. a simulation that diverged: such an episode end writes no final
+    frame, so every chunk ending there samples ``next_valid = 0`` and the critic drops it."""
     row, stamp = buffer.ptr, buffer.count
     done = jnp.logical_or(transitions["terminated"], transitions["truncated"])  # [B]
+    writes = done if next_valid is None else done & next_valid
     envs = jnp.arange(buffer.num_envs)
     slot = buffer.final_ptr  # [B]
 
@@ -151,14 +158,14 @@ def insert(buffer: ReplayBuffer, transitions: Transition) -> ReplayBuffer:
 
     def write_final(store: jax.Array, x: jax.Array) -> jax.Array:
         old = store[slot, envs]
-        mask = done.reshape(done.shape + (1,) * (x.ndim - 1))
+        mask = writes.reshape(writes.shape + (1,) * (x.ndim - 1))
         return store.at[slot, envs].set(jnp.where(mask, x.astype(store.dtype), old))
 
     final_obs = jax.tree.map(write_final, buffer.final_obs, next_obs)
     final_owner = buffer.final_owner.at[slot, envs].set(
-        jnp.where(done, stamp, buffer.final_owner[slot, envs])
+        jnp.where(writes, stamp, buffer.final_owner[slot, envs])
     )
-    final_ptr = jnp.where(done, (slot + 1) % buffer.final_capacity, slot)
+    final_ptr = jnp.where(writes, (slot + 1) % buffer.final_capacity, slot)
 
     data = {
         name: jax.tree.map(
