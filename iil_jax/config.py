@@ -179,6 +179,7 @@ class TrainConfig:
     steps_per_epoch: int = 20  # control steps per world in one jitted collection epoch
     updates_per_epoch: int = 20  # gradient updates after each epoch (UTD = this / num_envs*steps)
     buffer_capacity: int = 200_000  # online transitions kept (all worlds together)
+    interventions_offline: bool = True  # takeovers also feed the offline (demo) half of batches
     eval_every: int = 10  # epochs between evaluations (0: only at the end)
     eval_episodes: int = 32  # held-out episodes per evaluation
     eval_seed: int = 1_000_003  # evaluation key, distinct from every training key

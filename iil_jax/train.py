@@ -166,7 +166,9 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
                 batch = replay.sample_chunks(offline, key, batch_size, h, gamma)
                 step = agent.pretrain if hasattr(agent, "pretrain") else agent.update
             else:
-                batch = replay.sample_mixed(offline, online, key, batch_size, h, gamma)
+                batch = replay.sample_mixed(
+                    offline, online, key, batch_size, h, gamma, cfg.train.interventions_offline
+                )
                 step = agent.update
             agent, info = step(batch)
             return agent, info

@@ -215,15 +215,16 @@ def test_sample_mixed_half_and_half():
     offline = fill(history, 2 * 16)
     online_history = jax.tree.map(lambda x: -x if x.dtype == np.float32 else x, history)
     online = fill(online_history, 2 * 16)
-    mixed = jax.jit(replay.sample_mixed, static_argnums=(3, 4, 5))
-    batch = mixed(offline, online, jax.random.key(0), 10, 3, 0.99)
+    # the online history has takeovers; leave them out of the offline half here
+    mixed = jax.jit(replay.sample_mixed, static_argnums=(3, 4, 5, 6))
+    batch = mixed(offline, online, jax.random.key(0), 10, 3, 0.99, False)
     env_col = np.asarray(batch["observations"]["state"])[:, 1]
     time_col = np.asarray(batch["observations"]["state"])[:, 0]
     assert batch["actions"].shape == (10, 6)
     assert np.all(time_col[:5] >= 0) and np.all(env_col[:5] >= 0)
     assert np.all(time_col[5:] <= 0) and np.all(env_col[5:] <= 0)
     # Odd sizes: the online half takes the extra sample.
-    assert mixed(offline, online, jax.random.key(1), 7, 3, 0.99)["valid"].shape == (7, 3)
+    assert mixed(offline, online, jax.random.key(1), 7, 3, 0.99, False)["valid"].shape == (7, 3)
 
 
 def test_empty_buffer_samples_are_invalid():
@@ -282,3 +283,32 @@ def test_a_step_marked_invalid_is_never_bootstrapped_from():
     np.testing.assert_array_equal(batch["valid"], [[1, 1, 1], [1, 1, 1]])
     np.testing.assert_array_equal(batch["next_valid"], [0.0, 1.0])
     np.testing.assert_array_equal(batch["bootstrap"], [0.0, 1.0])
+
+
+def test_offline_half_draws_takeovers_in_proportion():
+    """sample_mixed's offline half is uniform over demos + intervened online slots, and its
+    takeover rows are exactly the intervened ones."""
+    demo = make_history(4, 30, seed=1)
+    demo["intervened"][:] = False
+    online_hist = make_history(4, 30, seed=2)
+    online_hist["intervened"][:] = False
+    online_hist["intervened"][5:15, 2] = True  # 10 takeover steps of world 2
+    online_hist["obs"]["state"][..., 2] += 1000.0  # mark online observations
+    offline, online = fill(demo, 120), fill(online_hist, 120)
+    sample = jax.jit(replay.sample_mixed, static_argnums=(3, 4, 5, 6))
+    batch = sample(offline, online, jax.random.key(0), 4096, 3, 0.9, True)
+    half = batch["observations"]["state"][:2048]
+    from_online = np.asarray(half[:, 2] >= 1000.0)
+    # 10 takeovers among 120 demo transitions
+    assert abs(from_online.mean() - 10 / 130) < 0.02
+    np.testing.assert_array_equal(np.asarray(half[from_online, 1]), 2.0)  # world 2 ...
+    t = np.asarray(half[from_online, 0])
+    assert ((t >= 5) & (t < 15)).all()  # ... at its takeover steps
+    np.testing.assert_array_equal(np.asarray(batch["intervened"][:2048][from_online, 0]), 1.0)
+    plain = sample(offline, online, jax.random.key(0), 4096, 3, 0.9, False)
+    assert (np.asarray(plain["observations"]["state"][:2048, 2]) < 1000.0).all()
+    # no takeovers yet: the offline half is all demos, and nothing invalid leaks in
+    none = fill(make_history(4, 30, seed=3), 120)
+    none = none.replace(data={**none.data, "intervened": jnp.zeros_like(none.data["intervened"])})
+    batch = sample(offline, none, jax.random.key(1), 512, 3, 0.9, True)
+    assert (np.asarray(batch["valid"][:256, 0]) == 1).all()

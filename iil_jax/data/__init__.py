@@ -7,6 +7,7 @@ from iil_jax.data.replay import (
     insert,
     insert_sequence,
     sample_chunks,
+    sample_flagged,
     sample_mixed,
 )
 
@@ -17,5 +18,6 @@ __all__ = [
     "insert",
     "insert_sequence",
     "sample_chunks",
+    "sample_flagged",
     "sample_mixed",
 ]

@@ -35,8 +35,8 @@ never happens. Images therefore live once in ``obs`` plus once per *episode* in 
 Offline and online buffers
 --------------------------
 Stage III trains on 50 % demo (offline) and 50 % online samples (:func:`sample_mixed`).
-Installer-intervened transitions must be inserted into *both* buffers by the caller (the
-training loop), with ``intervened=True``; the buffer itself does not route data.
+Installer-intervened transitions count as both: they are stored once, in the online buffer
+with ``intervened=True``, and :func:`sample_mixed` also draws them into the offline half.
 """
 
 from __future__ import annotations
@@ -295,6 +295,41 @@ def sample_chunks(
     return gather_chunks(buffer, ages, envs, horizon, gamma)
 
 
+def sample_flagged(
+    buffer: ReplayBuffer,
+    key: jax.Array,
+    batch_size: int,
+    horizon: int,
+    gamma: float,
+    flag: str = "intervened",
+) -> tuple[Batch, jax.Array]:
+    """Chunks starting uniformly at the stored slots whose boolean field `flag` is set.
+
+    Returns ``(batch, count)`` with ``count int[]`` the number of flagged slots; with none, the
+    batch is all ``valid = 0``. One cumulative sum over ``rows * B`` slots and a binary search per
+    sample: O(capacity) per call, a fraction of a millisecond on a GPU for millions of slots."""
+    rows, b = buffer.rows, buffer.num_envs
+    age_of_row = (buffer.ptr - 1 - jnp.arange(rows)) % rows
+    filled = age_of_row < buffer.size
+    flagged = (buffer.data[flag] & filled[:, None]).reshape(-1)
+    cdf = jnp.cumsum(flagged.astype(jnp.int32))
+    count = cdf[-1]
+    pick = jax.random.randint(key, (batch_size,), 0, jnp.maximum(count, 1))
+    slot = jnp.clip(jnp.searchsorted(cdf, pick, side="right"), 0, rows * b - 1)
+    batch = gather_chunks(buffer, age_of_row[slot // b], slot % b, horizon, gamma)
+    none = count == 0
+    for name in ("valid", "next_valid", "bootstrap", "intervened"):
+        batch[name] = jnp.where(none, 0.0, batch[name])
+    return batch, count
+
+
+def _select_rows(pick: jax.Array, a: Batch, b: Batch) -> Batch:
+    """Row-wise ``where(pick, a, b)`` over two batches of the same structure."""
+    return jax.tree.map(
+        lambda x, y: jnp.where(pick.reshape((-1,) + (1,) * (x.ndim - 1)), x, y), a, b
+    )
+
+
 def sample_mixed(
     offline: ReplayBuffer,
     online: ReplayBuffer,
@@ -302,14 +337,26 @@ def sample_mixed(
     batch_size: int,
     horizon: int,
     gamma: float,
+    interventions_offline: bool = True,
 ) -> Batch:
-    """50 % offline (demos + interventions) and 50 % online chunks, concatenated in that order.
+    """50 % offline and 50 % online chunks, concatenated in that order.
+
+    The offline half is the demonstrations plus, with `interventions_offline`, the installer's
+    takeovers (SPEC: intervened steps go to both buffers). Takeovers are not copied: they are
+    drawn from the online buffer's intervened slots, each offline row from them with probability
+    ``takeovers / (takeovers + demo transitions)``, i.e. uniformly over the union.
 
     Both buffers must hold the same observation structure. An empty online buffer yields
     ``valid = 0`` rows for its half, which every learner loss weights out.
     """
-    key_offline, key_online = jax.random.split(key)
+    key_offline, key_online, key_flagged, key_pick = jax.random.split(key, 4)
     n_offline = batch_size // 2
     part_offline = sample_chunks(offline, key_offline, n_offline, horizon, gamma)
+    if interventions_offline:
+        takeovers, count = sample_flagged(online, key_flagged, n_offline, horizon, gamma)
+        demos = offline.size * offline.num_envs
+        p = count / jnp.maximum(count + demos, 1)
+        pick = jax.random.uniform(key_pick, (n_offline,)) < p
+        part_offline = _select_rows(pick, takeovers, part_offline)
     part_online = sample_chunks(online, key_online, batch_size - n_offline, horizon, gamma)
     return jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=0), part_offline, part_online)
