@@ -18,7 +18,6 @@ import argparse
 import dataclasses
 import json
 import math
-import platform
 import time
 
 import jax
@@ -115,7 +114,6 @@ def main() -> None:
             "horizon": args.horizon,
             "staging_gap": env.cfg.scene.staging_gap,
             "device": str(jax.devices()[0]),
-            "host": platform.node(),
             "compile_s": compile_s,
             "run_s": run_s,
             "date": time.strftime("%Y-%m-%d"),

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import platform
 import time
 
 import jax
@@ -166,7 +165,6 @@ def main() -> None:
         "staging_gap": env.cfg.scene.staging_gap,
         "installer_config": dataclasses.asdict(installer.cfg),
         "device": str(jax.devices()[0]),
-        "host": platform.node(),
         "compile_s": compile_s,
         "run_s": run_s,
         "date": time.strftime("%Y-%m-%d"),

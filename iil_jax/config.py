@@ -172,7 +172,9 @@ class TrainConfig:
 
     method: str = "qc_fql"  # one of METHODS (Table 2)
     seed: int = 0  # one seed; see `seeds` for a vmapped sweep
-    num_demos: int = 20  # Stage I: successful expert episodes kept as demonstrations
+    num_demos: int = 20  # Stage I: expert episodes recorded as demonstrations
+    demo_aim: str = "human"  # Stage I expert's aim: "human" (jams and recoveries, multimodal,
+    # as the paper's installer) or "perfect" (installer.aim_* as configured)
     bc_steps: int = 2000  # Stage I: behaviour-cloning updates on the demonstrations
     warmup_steps: int = 2000  # Stage II: env steps (all worlds) that fill the buffer, no update
     online_steps: int = 100_000  # Stage III: env steps (all worlds) of online learning
@@ -192,6 +194,8 @@ class TrainConfig:
     def validate(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"method={self.method!r}; allowed: {', '.join(METHODS)}")
+        if self.demo_aim not in ("human", "perfect"):
+            raise ValueError(f"demo_aim={self.demo_aim!r}; allowed: human, perfect")
         positive = ("num_demos", "steps_per_epoch", "buffer_capacity", "eval_episodes")
         for key in positive:
             if getattr(self, key) < 1:

@@ -82,4 +82,8 @@ def summarise(out: dict[str, Any], full_depth: float, control_dt: float) -> dict
     }
     for name in FAILURE_MODES:
         row[f"eval/failure/{name}"] = int((modes == name).sum())
+    # a graded signal where few episodes seat: how far the panel got, and how hard it pressed
+    m = out["metrics"]
+    row["eval/final_depth_mm"] = float(np.mean(m["env/insertion_depth"]) * 1000.0)
+    row["eval/final_contact_force_n"] = float(np.mean(m["env/max_contact_force"]))
     return row

@@ -18,6 +18,7 @@ With several seeds every phase is vmapped over a leading seed axis of the whole 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import math
@@ -40,6 +41,7 @@ from iil_jax.data import replay
 from iil_jax.envs import ACTION_DIM, BatchEnv, WindowInsertionEnv
 from iil_jax.installer import sharing
 from iil_jax.installer.expert import Installer
+from iil_jax.installer.predicates import HUMAN_AIM
 from iil_jax.installer.rollouts import expert_rollout, init_carry
 from iil_jax.outputs import RunLogger
 
@@ -83,6 +85,11 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
     env = WindowInsertionEnv(cfg.env)
     benv = BatchEnv(env)
     installer = Installer.make(env, cfg.installer)
+    # Stage I's expert aims like a person unless told otherwise; takeovers use cfg.installer
+    demo_cfg = cfg.installer
+    if cfg.train.demo_aim == "human":
+        demo_cfg = dataclasses.replace(demo_cfg, **HUMAN_AIM)
+    demonstrator = Installer.make(env, demo_cfg)
     h = chunk_horizon(cfg)
     gamma = discount(cfg)
     batch_size = (cfg.agent.policy if hasattr(cfg.agent, "policy") else cfg.agent).batch_size
@@ -112,8 +119,8 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
 
     def stage_one(key: jax.Array):
         """Stage I data: the expert alone for `demo_steps` lockstep steps -> offline buffer."""
-        carry = init_carry(installer, benv, key)
-        _, rec = expert_rollout(installer, benv, carry, demo_steps)
+        carry = init_carry(demonstrator, benv, key)
+        _, rec = expert_rollout(demonstrator, benv, carry, demo_steps)
         keys = ("obs", "action", "reward", "terminated", "truncated", "next_obs")
         trans = {k: rec[k] for k in keys}
         trans["intervened"] = jnp.zeros_like(rec["terminated"])  # demos are not takeovers

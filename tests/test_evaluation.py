@@ -56,3 +56,7 @@ def test_each_failure_mode_is_recognised():
     assert row["eval/failure/entry_wedging"] == 2
     assert sum(row[f"eval/failure/{m}"] for m in ev.FAILURE_MODES) == 7
     assert row["eval/time_to_seat_s"] == 10.0
+    assert (
+        abs(row["eval/final_depth_mm"] - 1000 * np.mean(out["metrics"]["env/insertion_depth"]))
+        < 1e-9
+    )
