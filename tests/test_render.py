@@ -107,18 +107,24 @@ def test_depth_and_geom_id_match_mj_ray(world):
             assert len(np.unique(ref_geom)) >= 3  # the samples see several geoms, not one wall
 
 
-def test_full_image_agrees_with_mj_ray_at_low_resolution():
-    """Every pixel of a 24x32 (H x W, non-square) image: exercises the aspect ratio and edges."""
-    m, info = scene.build()
+def test_full_image_agrees_with_mj_ray_at_low_resolution(world):
+    """Every pixel of a 24x32 (H x W, non-square) image, unbatched: the aspect ratio, the edges."""
+    m, info, _, _ = world
     qpos = _qpos(m, info, (0.0, 0.002, 0.0))
     d = _mj_data(m, qpos)
     mx = mjx.put_model(m)
-    data = render.pose_data(mx, mjx.make_data(mx), jnp.asarray(qpos, jnp.float32))
+    template = mjx.make_data(mx)
     height, width = 24, 32
     r = render.Renderer.build(m, ("wrist", "side"), height, width)
     rows, cols = (a.ravel() for a in np.mgrid[:height, :width])
-    for cam in r.cameras:
-        out = render.render(r, data, cam)  # eager: a second compile would cost more here
+
+    @jax.jit
+    def frames(q):
+        data = render.pose_data(mx, template, q)
+        return {cam: render.render(r, data, cam) for cam in r.cameras}
+
+    outs = frames(jnp.asarray(qpos, jnp.float32))
+    for cam, out in outs.items():
         origin, dirs = _camera_dirs(m, d, cam, rows, cols, height, width)
         ref_dist, ref_geom = _mj_ray(m, d, origin, dirs)
         geom, dist = np.asarray(out.geom_id).ravel(), np.asarray(out.dist).ravel()
@@ -229,34 +235,52 @@ def test_wrist_camera_follows_the_arm(world):
 
 
 def test_jits_once_vmaps_and_is_deterministic(world):
-    """The shared vmapped program (one trace, enforced) is bit-identical on reruns, follows its
-    inputs' order, and matches an unbatched render of one world."""
+    """The shared vmapped program (one trace, enforced) is bit-identical on reruns and follows
+    its inputs' order. (Unbatched rendering is checked against mj_ray at low resolution.)"""
     m, info, r, frames = world
     poses = [_qpos(m, info), _moved_arm(m, info, 0.01)]
     first, again, swapped = frames(*poses), frames(*poses), frames(*poses[::-1])
-    mx = mjx.put_model(m)
-    single = render.pose_data(mx, mjx.make_data(mx), jnp.asarray(poses[1], jnp.float32))
     for cam in r.cameras:
         a, b = np.asarray(first[0][cam].rgb), np.asarray(first[1][cam].rgb)
         assert a.shape == IMAGE_SHAPE and a.dtype == np.uint8
         np.testing.assert_array_equal(a, np.asarray(again[0][cam].rgb))
         np.testing.assert_array_equal(a, np.asarray(swapped[1][cam].rgb))
         assert not np.array_equal(a, b)
-        # an unbatched (here eager) program may round the last bit of a shade differently
-        alone = np.asarray(render.render(r, single, cam).rgb, int)
-        assert np.abs(b.astype(int) - alone).max() <= 1
 
 
-def test_pixels_env_reset_and_step_shapes():
-    """obs_mode='pixels' through BatchEnv: uint8 camera images next to the proprio vector."""
-    env = WindowInsertionEnv(EnvConfig(obs_mode="pixels", num_envs=2))
-    batch = BatchEnv(env)
-    state = jax.jit(batch.reset)(jax.random.key(0))
-    state = jax.jit(batch.step)(state, jnp.zeros((2, 7)).at[:, 6].set(1.0))
+@pytest.fixture(scope="module")
+def pixel_env():
+    return BatchEnv(WindowInsertionEnv(EnvConfig(obs_mode="pixels", num_envs=2)))
+
+
+def _check_obs(env, obs):
     spec = env.observation_spec()
-    assert set(state.obs) == set(spec) == {"proprio", "wrist", "side"}
+    assert set(obs) == set(spec) == {"proprio", "wrist", "side"}
     for key, (shape, dtype) in spec.items():
-        assert state.obs[key].shape == (2, *shape) and state.obs[key].dtype == dtype
-    assert state.obs["proprio"].shape[-1] == PROPRIO_DIM
-    assert int(np.asarray(state.obs["wrist"]).std()) > 0 and np.asarray(state.obs["side"]).max() > 0
+        assert obs[key].shape == (2, *shape) and obs[key].dtype == dtype, key
+    assert spec["proprio"][0] == (PROPRIO_DIM,)
+
+
+def test_pixels_env_reset_and_step_shapes(pixel_env):
+    """obs_mode='pixels' through BatchEnv (2 worlds): uint8 camera images next to proprio. The
+    reset runs; the step is traced only (compiling it on CPU takes minutes: see the slow test)."""
+    state = jax.jit(pixel_env.reset)(jax.random.key(0))
+    _check_obs(pixel_env.env, state.obs)
     chex.assert_tree_all_finite(state.obs["proprio"])
+    for cam in ("wrist", "side"):
+        img = np.asarray(state.obs[cam])
+        assert img.std() > 5  # a picture, not a blank
+        assert not np.array_equal(img[0], img[1]) or cam == "wrist"  # random starts differ
+    action = jnp.zeros((2, 7)).at[:, 6].set(1.0)
+    nxt = jax.eval_shape(pixel_env.step, state, action)
+    _check_obs(pixel_env.env, nxt.obs)
+    _check_obs(pixel_env.env, nxt.info["terminal_obs"])
+
+
+@pytest.mark.slow
+def test_pixels_env_step_sees_the_push(pixel_env):
+    """A jitted pixel-mode step: pushing along the insertion axis changes the side view."""
+    state = jax.jit(pixel_env.reset)(jax.random.key(0))
+    nxt = jax.jit(pixel_env.step)(state, jnp.zeros((2, 7)).at[:, 0].set(1.0).at[:, 6].set(1.0))
+    _check_obs(pixel_env.env, nxt.obs)
+    assert np.abs(np.asarray(nxt.obs["side"], int) - np.asarray(state.obs["side"], int)).max() > 50

@@ -59,11 +59,12 @@ class Frame(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class _GeomClass:
-    """Geoms of one type and one opacity class, intersected together (static numpy)."""
+    """Visible geoms of one type, intersected together (static numpy)."""
 
     geom_type: int
     ids: np.ndarray  # (n,) geom ids
     size: np.ndarray  # (n, 3)
+    translucent: np.ndarray  # (n,) bool: 0 < alpha < 1, composited over what lies behind
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -78,8 +79,8 @@ class Renderer:
     height: int
     width: int
     ray_dirs_cam: np.ndarray  # (ncam, H * W, 3) unit view rays in each camera's frame
-    opaque: tuple[_GeomClass, ...]
-    translucent: tuple[_GeomClass, ...]
+    classes: tuple[_GeomClass, ...]  # visible geoms by type
+    has_translucent: bool
     geom_type: np.ndarray  # (ngeom,) mjtGeom of every model geom
     geom_size: np.ndarray  # (ngeom, 3)
     geom_rgb: np.ndarray  # (ngeom, 3) linear colour, material applied
@@ -126,13 +127,12 @@ class Renderer:
             names = [mujoco.mjtGeom(t).name for t in sorted(unsupported)]
             raise ValueError(f"geom types {names} are not supported by the ray caster")
 
-        def classes(mask):
-            out = []
-            for t in SUPPORTED_TYPES:
-                ids = np.flatnonzero(mask & (m.geom_type == t))
-                if ids.size:
-                    out.append(_GeomClass(int(t), ids, m.geom_size[ids].astype(np.float32)))
-            return tuple(out)
+        classes = []
+        for t in SUPPORTED_TYPES:
+            ids = np.flatnonzero(visible & (m.geom_type == t))
+            if ids.size:
+                size = m.geom_size[ids].astype(np.float32)
+                classes.append(_GeomClass(int(t), ids, size, rgba[ids, 3] < 1.0))
 
         lights = np.asarray(m.light_dir, np.float32).reshape(-1, 3)
         lights = lights / np.linalg.norm(lights, axis=1, keepdims=True)
@@ -143,8 +143,8 @@ class Renderer:
             height=height,
             width=width,
             ray_dirs_cam=dirs.astype(np.float32),
-            opaque=classes(visible & (rgba[:, 3] >= 1.0)),
-            translucent=classes(visible & (rgba[:, 3] < 1.0)),
+            classes=tuple(classes),
+            has_translucent=bool(np.any(visible & (rgba[:, 3] < 1.0))),
             geom_type=m.geom_type.copy(),
             geom_size=m.geom_size.astype(np.float32),
             geom_rgb=rgba[:, :3],
@@ -174,9 +174,11 @@ def camera_rays(fovy_deg: float, height: int, width: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- intersection
-# Each function takes the ray origin o (n, 3) and directions d (R, n, 3) in the local frames of n
-# geoms of one type, sizes (n, 3), and returns the nearest hit distance t >= 0, (R, n), inf if none.
-# All rays of a camera share one origin, which is why o carries no ray axis.
+# Each function takes the ray origin o = (ox, oy, oz), each (n, 1), and directions d = (dx, dy, dz),
+# each (n, R), in the local frames of n geoms of one type, with sizes s = (s0, s1, s2), each
+# (n, 1), and returns the nearest hit distance t >= 0, (n, R), inf where there is none. All rays of
+# a camera share one origin. Components are separate (n, R) arrays with rays along the minor axis
+# so that XLA fuses every formula into long elementwise loops, with no (..., 3) intermediates.
 
 
 def _first_positive(t_near, t_far, hit):
@@ -188,71 +190,72 @@ def _quadratic(a, half_b, c):
     """Roots of a t^2 + 2 half_b t + c; (near, far, real)."""
     disc = half_b * half_b - a * c
     sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-    a_safe = jnp.where(a > 1e-12, a, 1.0)
-    return (-half_b - sq) / a_safe, (-half_b + sq) / a_safe, (disc >= 0) & (a > 1e-12)
+    real = (disc >= 0) & (a > 1e-12)
+    inv_a = 1.0 / jnp.where(real, a, 1.0)
+    return (-half_b - sq) * inv_a, (-half_b + sq) * inv_a, real
 
 
-def _ray_plane(o, d, size):
+def _ray_plane(o, d, s):
     # one-sided, like mj_ray: only rays travelling towards -z (seeing the front face) hit
-    dz = d[..., 2]
-    t = -o[None, :, 2] / jnp.where(dz < -1e-12, dz, -1.0)
-    p = o[None] + t[..., None] * d
-    inside = lambda k: (size[None, :, k] <= 0) | (jnp.abs(p[..., k]) <= size[None, :, k])
-    hit = (dz < -1e-12) & (t >= 0) & inside(0) & inside(1)
+    ox, oy, oz = o
+    dx, dy, dz = d
+    toward = dz < -1e-12
+    t = -oz / jnp.where(toward, dz, -1.0)
+    inside = lambda p, half: (half <= 0) | (jnp.abs(p) <= half)  # size 0: unbounded
+    hit = toward & (t >= 0) & inside(ox + t * dx, s[0]) & inside(oy + t * dy, s[1])
     return jnp.where(hit, t, _NO_HIT)
 
 
 def _ray_sphere_at(o, d, radius, z_centre):
-    oc = o.at[:, 2].add(-z_centre)  # (n, 3)
-    half_b = jnp.einsum("rnk,nk->rn", d, oc)
-    c = jnp.sum(oc * oc, axis=1) - radius**2
-    near, far, real = _quadratic(jnp.ones_like(half_b), half_b, c[None])
+    ox, oy, oz = o[0], o[1], o[2] - z_centre
+    half_b = ox * d[0] + oy * d[1] + oz * d[2]
+    near, far, real = _quadratic(1.0, half_b, ox * ox + oy * oy + oz * oz - radius * radius)
     return _first_positive(near, far, real)
 
 
-def _ray_sphere(o, d, size):
-    return _ray_sphere_at(o, d, size[:, 0], 0.0)
+def _ray_sphere(o, d, s):
+    return _ray_sphere_at(o, d, s[0], 0.0)
 
 
 def _ray_side(o, d, radius, half_height):
-    """Lateral surface of the z-axis cylinder |z| <= half_height."""
-    dx, dy = d[..., 0], d[..., 1]
-    a = dx * dx + dy * dy
-    half_b = o[None, :, 0] * dx + o[None, :, 1] * dy
-    c = (o[:, 0] ** 2 + o[:, 1] ** 2 - radius**2)[None]
-    near, far, real = _quadratic(a, half_b, c)
-    z_near = o[None, :, 2] + near * d[..., 2]
-    z_far = o[None, :, 2] + far * d[..., 2]
-    t_near = jnp.where(real & (jnp.abs(z_near) <= half_height) & (near >= 0), near, _NO_HIT)
-    t_far = jnp.where(real & (jnp.abs(z_far) <= half_height) & (far >= 0), far, _NO_HIT)
-    return jnp.minimum(t_near, t_far)
+    """Lateral surface of the z-axis cylinder of `radius`, |z| <= half_height."""
+    ox, oy, oz = o
+    dx, dy, dz = d
+    near, far, real = _quadratic(
+        dx * dx + dy * dy, ox * dx + oy * dy, ox * ox + oy * oy - radius * radius
+    )
+    ok = lambda t: real & (t >= 0) & (jnp.abs(oz + t * dz) <= half_height)
+    return jnp.minimum(jnp.where(ok(near), near, _NO_HIT), jnp.where(ok(far), far, _NO_HIT))
 
 
-def _ray_capsule(o, d, size):
-    r, h = size[:, 0], size[:, 1]
-    caps = jnp.minimum(_ray_sphere_at(o, d, r, h), _ray_sphere_at(o, d, r, -h))
-    return jnp.minimum(_ray_side(o, d, r, h), caps)
+def _ray_capsule(o, d, s):
+    radius, half = s[0], s[1]
+    caps = jnp.minimum(_ray_sphere_at(o, d, radius, half), _ray_sphere_at(o, d, radius, -half))
+    return jnp.minimum(_ray_side(o, d, radius, half), caps)
 
 
-def _ray_cylinder(o, d, size):
-    r, h = size[:, 0], size[:, 1]
-    dz = d[..., 2]
-    dz_safe = jnp.where(jnp.abs(dz) > 1e-12, dz, 1e-12)
-    t_caps = []
-    for sign in (1.0, -1.0):
-        t = (sign * h[None] - o[None, :, 2]) / dz_safe
-        px, py = o[None, :, 0] + t * d[..., 0], o[None, :, 1] + t * d[..., 1]
-        t_caps.append(jnp.where((t >= 0) & (px * px + py * py <= (r * r)[None]), t, _NO_HIT))
-    return jnp.minimum(_ray_side(o, d, r, h), jnp.minimum(*t_caps))
+def _ray_cylinder(o, d, s):
+    ox, oy, oz = o
+    dx, dy, dz = d
+    radius, half = s[0], s[1]
+    inv_dz = 1.0 / jnp.where(jnp.abs(dz) > 1e-12, dz, 1e-12)
+    t = _ray_side(o, d, radius, half)
+    for sign in (1.0, -1.0):  # the two flat caps
+        t_cap = (sign * half - oz) * inv_dz
+        px, py = ox + t_cap * dx, oy + t_cap * dy
+        on_cap = (t_cap >= 0) & (px * px + py * py <= radius * radius)
+        t = jnp.minimum(t, jnp.where(on_cap, t_cap, _NO_HIT))
+    return t
 
 
-def _ray_box(o, d, size):
+def _ray_box(o, d, s):
     # slabs; a zero direction component gets a huge inverse, which keeps the slab test exact
-    inv = 1.0 / jnp.where(jnp.abs(d) > 1e-12, d, 1e-12)
-    t1 = (-size[None] - o[None]) * inv
-    t2 = (size[None] - o[None]) * inv
-    t_near = jnp.max(jnp.minimum(t1, t2), axis=-1)
-    t_far = jnp.min(jnp.maximum(t1, t2), axis=-1)
+    t_near, t_far = -_NO_HIT, _NO_HIT
+    for ok, dk, sk in zip(o, d, s, strict=True):
+        inv = 1.0 / jnp.where(jnp.abs(dk) > 1e-12, dk, 1e-12)
+        t1, t2 = (-sk - ok) * inv, (sk - ok) * inv
+        t_near = jnp.maximum(t_near, jnp.minimum(t1, t2))
+        t_far = jnp.minimum(t_far, jnp.maximum(t1, t2))
     return _first_positive(t_near, t_far, t_near <= t_far)
 
 
@@ -265,22 +268,34 @@ _INTERSECT = {
 }
 
 
-def _nearest(classes, data: mjx.Data, origin, dirs):
-    """Nearest hit over `classes`: distance (R,) (inf if none) and geom id (R,) (-1 if none)."""
-    t_best = jnp.full(dirs.shape[0], _NO_HIT)
-    g_best = jnp.full(dirs.shape[0], -1, jnp.int32)
-    for gc in classes:  # a few geom types: a static Python loop, each vectorised over rays x geoms
-        pos = data.geom_xpos[gc.ids]  # (n, 3)
+def _nearest(r: Renderer, data: mjx.Data, origin, dirs):
+    """Nearest opaque and nearest translucent hit of each ray: (t, geom) pairs, (R,) each, with
+    t = inf and geom = -1 where there is none. One intersection pass serves both."""
+    nray = dirs.shape[0]
+    best = {
+        False: (jnp.full(nray, _NO_HIT), jnp.full(nray, -1, jnp.int32)),
+        True: (jnp.full(nray, _NO_HIT), jnp.full(nray, -1, jnp.int32)),
+    }
+    for gc in r.classes:  # a few geom types: a static loop, each vectorised over geoms x rays
         mat = data.geom_xmat[gc.ids]  # (n, 3, 3), local -> world
-        o_local = jnp.einsum("nkj,nk->nj", mat, origin[None] - pos)
-        d_local = jnp.einsum("rk,nkj->rnj", dirs, mat)
-        t = _INTERSECT[gc.geom_type](o_local, d_local, jnp.asarray(gc.size))  # (R, n)
-        k = jnp.argmin(t, axis=1)
-        t_min = jnp.take_along_axis(t, k[:, None], axis=1)[:, 0]
-        closer = t_min < t_best
-        t_best = jnp.where(closer, t_min, t_best)
-        g_best = jnp.where(closer, jnp.asarray(gc.ids, jnp.int32)[k], g_best)
-    return t_best, g_best
+        o_local = jnp.einsum("nkj,nk->nj", mat, origin[None] - data.geom_xpos[gc.ids])
+        d_world = [dirs[:, k][None, :] for k in range(3)]  # (1, R) each
+        d_local = [sum(d_world[k] * mat[:, k, j, None] for k in range(3)) for j in range(3)]
+        o = [o_local[:, j, None] for j in range(3)]
+        size = [jnp.asarray(gc.size[:, j, None]) for j in range(3)]
+        t = _INTERSECT[gc.geom_type](o, d_local, size)  # (n, R)
+        for glass in (False, True):
+            cols = np.flatnonzero(gc.translucent == glass)
+            if cols.size == 0:
+                continue
+            t_sel = t[cols]
+            k = jnp.argmin(t_sel, axis=0)
+            t_min = jnp.min(t_sel, axis=0)
+            t_best, g_best = best[glass]
+            closer = t_min < t_best
+            ids = jnp.asarray(gc.ids[cols], jnp.int32)
+            best[glass] = (jnp.where(closer, t_min, t_best), jnp.where(closer, ids[k], g_best))
+    return best[False], best[True]
 
 
 def _normal(r: Renderer, data: mjx.Data, origin, dirs, t, geom):
@@ -329,11 +344,10 @@ def cast(r: Renderer, data: mjx.Data, origin: jax.Array, dirs: jax.Array):
     Returns rgb float32 (R, 3) in [0, 1], dist float32 (R,) with -1 for no hit, the first hit's
     geom int32 (R,) and the first opaque geom int32 (R,), -1 for none.
     """
-    t_opaque, g_opaque = _nearest(r.opaque, data, origin, dirs)
+    (t_opaque, g_opaque), (t_glass, g_glass) = _nearest(r, data, origin, dirs)
     colour = _shade(r, _normal(r, data, origin, dirs, t_opaque, g_opaque), dirs, g_opaque)
     t_first, g_first = t_opaque, g_opaque
-    if r.translucent:
-        t_glass, g_glass = _nearest(r.translucent, data, origin, dirs)
+    if r.has_translucent:
         glass = _shade(r, _normal(r, data, origin, dirs, t_glass, g_glass), dirs, g_glass)
         in_front = t_glass < t_opaque
         alpha = jnp.where(in_front, jnp.asarray(r.geom_alpha)[jnp.maximum(g_glass, 0)], 0.0)

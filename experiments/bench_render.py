@@ -1,0 +1,119 @@
+"""Rendering throughput of the JAX ray caster against batch size: both cameras at 128x128.
+
+For each batch size B it times, after compilation, one jitted program that takes (B, nq) qpos,
+recomputes kinematics (`render.pose_data`) and renders every camera of every world, as
+`obs_mode='pixels'` does at each control step. Rates: worlds/s (both cameras) and frames/s
+(= cameras x worlds/s). The qpos are reset states of the env (random starts), so each camera sees
+what it sees in training. `--physics` also times one control step of `BatchEnv.step` in state
+mode at the same batch, the yardstick of the issue's aim (rendering cheaper than one step).
+
+Examples:
+  python experiments/bench_render.py --batch 1,4,16                                   # CPU
+  python experiments/bench_render.py --impl warp --batch 1024,4096,16384 --physics    # GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from iil_jax.envs import BatchEnv, EnvConfig, WindowInsertionEnv, render
+from iil_jax.envs.wrappers import resolve_batch_mode
+
+
+def _time(fn, *args, repeats: int) -> float:
+    """Median wall time of fn(*args) after one warm-up call (compilation excluded)."""
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def _start_qpos(env: WindowInsertionEnv, batch: int) -> jax.Array:
+    """(batch, nq) random starts; one world's reset is mapped, which compiles it once."""
+    keys = jax.random.split(jax.random.key(0), batch)
+    return jax.jit(lambda k: jax.lax.map(lambda kk: env.reset(kk).data.qpos, k))(keys)
+
+
+def bench_render(env, renderer, qpos, batch_mode: str, repeats: int) -> dict:
+    def one(q):
+        return render.render_rgb(renderer, render.pose_data(env.smooth_model, env._template, q))
+
+    batched = jax.vmap(one) if batch_mode == "vmap" else (lambda q: jax.lax.map(one, q))
+    fn = jax.jit(batched)
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(qpos))
+    compile_s = time.perf_counter() - t0
+    seconds = _time(fn, qpos, repeats=repeats)
+    batch, ncam = qpos.shape[0], len(renderer.cameras)
+    return {
+        "worlds": batch,
+        "cameras": list(renderer.cameras),
+        "batch_mode": batch_mode,
+        "seconds_per_call": seconds,
+        "worlds_per_s": batch / seconds,
+        "frames_per_s": batch * ncam / seconds,
+        "compile_s": compile_s,
+    }
+
+
+def bench_physics(impl: str, batch: int, batch_mode: str, repeats: int) -> dict:
+    env = WindowInsertionEnv(EnvConfig(impl=impl, batch_mode=batch_mode, num_envs=batch))
+    benv = BatchEnv(env)
+    state = jax.jit(benv.reset)(jax.random.key(0))
+    action = jnp.zeros((batch, 7)).at[:, 0].set(0.3).at[:, 6].set(1.0)
+    step = jax.jit(benv.step)
+    seconds = _time(step, state, action, repeats=repeats)
+    return {"worlds": batch, "control_step_s": seconds, "control_steps_per_s": batch / seconds}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--impl", default="jax", help="physics impl of the env (rendering is JAX)")
+    p.add_argument("--batch", default="1,4,16", help="comma-separated world counts")
+    p.add_argument("--batch-mode", default="vmap", help="vmap or map (over worlds), or auto")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--size", type=int, default=128, help="image height = width (pixels)")
+    p.add_argument("--groups", default="0,1,2", help="rendered geom groups (2 = the arm)")
+    p.add_argument("--physics", action="store_true", help="also time one BatchEnv control step")
+    args = p.parse_args()
+
+    env = WindowInsertionEnv(EnvConfig(impl=args.impl))
+    groups = tuple(int(g) for g in args.groups.split(","))
+    renderer = render.Renderer.build(
+        env.mj_model, ("wrist", "side"), args.size, args.size, geom_groups=groups
+    )
+    batch_mode = resolve_batch_mode(args.batch_mode)
+    results = []
+    for batch in (int(b) for b in args.batch.split(",")):
+        row = bench_render(env, renderer, _start_qpos(env, batch), batch_mode, args.repeats)
+        if args.physics:
+            phys = bench_physics(args.impl, batch, resolve_batch_mode("auto"), args.repeats)
+            row["physics"] = phys
+            row["render_over_physics"] = row["seconds_per_call"] / phys["control_step_s"]
+        print(json.dumps(row), flush=True)
+        results.append(row)
+    summary = {
+        "device": str(jax.devices()[0].device_kind),
+        "backend": jax.default_backend(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "image": [args.size, args.size, 3],
+        "geom_groups": list(groups),
+        "rendered_geoms": int(sum(c.ids.size for c in renderer.classes)),
+        "results": results,
+    }
+    print(json.dumps(summary, indent=1))
+
+
+if __name__ == "__main__":
+    main()
