@@ -47,11 +47,12 @@
                     <geom class="iiwa_visual" type="cylinder" size="0.04 0.04" pos="0 0 0.04" rgba="0.2 0.2 0.2 1"/>
                     <geom class="iiwa_visual" type="cylinder" size="0.06 0.01" pos="0 0 0.09" rgba="0.1 0.1 0.1 1"/>
                     <site name="tcp" pos="0 0 0.1" size="0.01" rgba="1 0 0 1"/>
-                    <!-- wrist camera on a bracket beside the flange, 9 cm off the tool axis (above it at
-                         the staging pose) and 5 cm behind the flange, looking along the tool axis
-                         tilted 10 deg towards it: through the glass it sees the head jamb and
-                         both side jambs of the opening with the cup at the bottom of the image -->
-                    <camera name="wrist" pos="-0.1 0 0.0" xyaxes="0 -1 0 -0.985 0 0.174" fovy="100"/>
+                    <!-- wrist camera on a bracket beside the flange, 10 cm off the tool axis (above it at
+                         the staging pose) and 3 cm behind the flange, looking along the tool axis
+                         tilted 10 deg towards it, 120 deg field of view: through the glass it sees
+                         the whole rough opening from staging to nearly seated, with the cup and
+                         the last link at the bottom of the image -->
+                    <camera name="wrist" pos="-0.1 0 -0.03" xyaxes="0 -1 0 -0.985 0 0.174" fovy="120"/>
                   </body>
                 </body>
               </body>

@@ -53,7 +53,7 @@
     <geom name="floor" type="plane" size="3 3 0.1" material="floor" contype="0" conaffinity="0"/>
     <!-- close-up of the left jamb's inner edge; iil_jax.envs.scene re-aims it from the buck
          geometry (see SIDE_CAM_* there for why this view resolves the 1 mm gap) -->
-    <camera name="side" pos="0.66 -0.263 0.6" xyaxes="0.0857 -0.9963 0 0 0 1" fovy="20"/>
+    <camera name="side" pos="0.66 -0.254 0.6" xyaxes="0.0214 -0.9998 0 0 0 1" fovy="20"/>
 
     <include file="iiwa14.xml"/>
 

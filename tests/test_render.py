@@ -92,6 +92,7 @@ def test_depth_and_geom_id_match_mj_ray(world):
     arm = rng.uniform(-0.05, 0.05, 7)
     poses = [_qpos(m, info), _qpos(m, info, (0.004, -0.003, 0.002), quat, arm)]
     height, width = IMAGE_SHAPE[:2]
+    seen = set()
     for qpos, out in zip(poses, frames(*poses), strict=True):
         d = _mj_data(m, qpos)
         for cam in r.cameras:
@@ -104,7 +105,8 @@ def test_depth_and_geom_id_match_mj_ray(world):
             # float32 vs float64 can only flip pixels whose ray grazes a silhouette edge
             assert same.mean() >= 0.99, f"{cam}: {np.flatnonzero(~same)}"
             np.testing.assert_allclose(dist[same], ref_dist[same], atol=5e-5)
-            assert len(np.unique(ref_geom)) >= 3  # the samples see several geoms, not one wall
+            seen.update(ref_geom.tolist())
+    assert len(seen - {-1}) >= 6  # the samples cover arm, cup, panel and buck, not one wall
 
 
 def test_full_image_agrees_with_mj_ray_at_low_resolution(world):
@@ -180,6 +182,34 @@ def test_side_camera_resolves_the_gap_and_follows_the_panel(world):
     assert abs(col0 - pred0) <= 1.0
 
 
+def test_side_camera_shows_the_seated_clearance(world):
+    """Seated panel, centre row of the side view: the 1 mm gap between panel edge and jamb shows
+    as a band of darker pixels (the slot: the panel's side face over the dark stop), ~2.6 px per
+    mm of gap; it closes when the panel touches the jamb and widens when the gap doubles."""
+    m, info, _, frames = world
+    row = IMAGE_SHAPE[0] // 2
+
+    def seated(dy):
+        q = _qpos(m, info)
+        pa = info.panel_qpos_adr
+        q[pa : pa + 3] = info.seat_pos + np.array([0.0, dy, 0.0])
+        return q
+
+    def gap_pixels(frame):
+        rgb = np.asarray(frame["side"].rgb, int)[row]
+        geom = np.asarray(frame["side"].geom_id)[row]
+        glass = rgb[IMAGE_SHAPE[1] // 4]  # well inside the panel's back face
+        darker = np.abs(rgb - glass).max(axis=1) > 20
+        return int(np.sum(darker & (geom != info.buck_geoms[0])))
+
+    per_side = info.clearance / 2
+    nominal, touching = frames(seated(0.0), seated(-per_side))
+    doubled, _ = frames(seated(per_side), seated(0.0))
+    assert 2 <= gap_pixels(nominal) <= 4
+    assert gap_pixels(touching) == 0
+    assert gap_pixels(doubled) >= gap_pixels(nominal) + 2
+
+
 def test_wrist_camera_sees_the_panel_move_along_the_axis(world):
     """Panel pushed 5 mm along the insertion axis (off the cup): every wrist pixel that sees the
     panel's back face sees it 5 mm / cos(angle to the axis) farther."""
@@ -209,13 +239,13 @@ def _moved_arm(m, info, dy):
 
 
 def test_wrist_camera_follows_the_arm(world):
-    """Arm and panel moved 10 mm along world +y: through the glass, the left jamb's inner edge
+    """Arm and panel moved 30 mm along world +y: through the glass, the left jamb's inner edge
     moves in the wrist image to where the pinhole projection of that edge says it goes."""
     m, info, _, frames = world
     height, width = IMAGE_SHAPE[:2]
     row = height // 2
     jamb = info.buck_geoms[0]
-    poses = [_moved_arm(m, info, dy) for dy in (0.0, 0.01)]
+    poses = [_moved_arm(m, info, dy) for dy in (0.0, 0.03)]
     cols, predicted = [], []
     for qpos, out in zip(poses, frames(*poses), strict=True):
         seen = np.flatnonzero(np.asarray(out["wrist"].opaque_id)[row] == jamb)
@@ -229,7 +259,7 @@ def test_wrist_camera_follows_the_arm(world):
             _project(m, d, "wrist", np.array([x, y, z]), height, width) for z in (0.5, 0.7)
         )
         predicted.append(c1 + (c2 - c1) * (row + 0.5 - r1) / (r2 - r1))
-    assert predicted[1] - predicted[0] > 1.5  # the camera moved with the arm
+    assert predicted[1] - predicted[0] > 3.0  # the camera moved with the arm
     for col, pred in zip(cols, predicted, strict=True):
         assert pred - 1.0 <= col <= pred + 1.0
 

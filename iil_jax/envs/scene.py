@@ -30,11 +30,13 @@ BUCK_FRONT_X = 0.80
 OPENING_CENTRE_Z = 0.6
 # Side camera (see `_set_side_camera`): a close-up of the left jamb's inner edge, the one place
 # where a 1 mm gap can be resolved at 128 x 128. At 0.14 m with a 20 deg field of view a pixel
-# spans 0.39 mm there, so the nominal 1 mm gap per side is ~2.5 pixels wide. It looks along the
-# insertion axis (the only direction that sees into the slot between panel edge and jamb), from
-# 12 mm outside the edge so that the panel's side face and the jamb's front face are both in view.
+# spans 0.39 mm there, so the nominal 1 mm gap per side is ~2.6 pixels wide. It looks along the
+# insertion axis, the only direction that sees into the slot between panel edge and jamb, from
+# 3 mm outside the edge: the panel's side face then shows as a band whose width tells the
+# remaining distance to the buck, and once the panel is in, the rays through the gap reach the
+# dark stop, so the gap reads as a dark line between glass and jamb.
 SIDE_CAM_DISTANCE = 0.14  # m in front of the buck's front face
-SIDE_CAM_OUTSET = 0.012  # m outside the opening's edge
+SIDE_CAM_OUTSET = 0.003  # m outside the opening's edge
 SIDE_CAM_FOVY = 20.0  # deg
 PANEL_HALF_WIDTH = 0.25  # the 0.5 m x 0.5 m panel (in-plane half extents)
 
@@ -134,12 +136,11 @@ def _set_side_camera(spec: mujoco.MjSpec, cfg: SceneConfig) -> None:
     right = np.cross(forward, [0.0, 0.0, 1.0])
     right /= np.linalg.norm(right)
     up = np.cross(right, forward)
-    quat = np.zeros(4)
-    # MuJoCo cameras look along -z of their frame with y up: columns (x, y, z) = (right, up, -fwd)
-    mujoco.mju_mat2Quat(quat, np.stack([right, up, -forward], axis=1).ravel())
     cam = spec.camera("side")
     cam.pos = pos
-    cam.quat = quat
+    # MuJoCo cameras look along -z of their frame with x right and y up
+    cam.alt.type = mujoco.mjtOrientation.mjORIENTATION_XYAXES
+    cam.alt.xyaxes = np.concatenate([right, up])
     cam.fovy = SIDE_CAM_FOVY
 
 
@@ -167,6 +168,22 @@ def build_spec(cfg: SceneConfig) -> mujoco.MjSpec:
     _set_buck(spec, cfg)
     _set_side_camera(spec, cfg)
     return spec
+
+
+def build_arm(cfg: SceneConfig | None = None) -> mujoco.MjModel:
+    """The arm alone (no panel, buck, suction weld or cameras), for the controller's dynamics.
+
+    The panel is a free body, its own kinematic tree, so the arm's rows of the mass matrix and
+    bias forces do not depend on it: this model gives the same arm terms as the full scene with
+    7 dofs instead of 13 and fewer bodies and geoms to move. Arm joints, dofs, the `tcp` site and
+    the `gripper` body keep the full model's indices (the arm comes first in the MJCF)."""
+    spec = build_spec(cfg or SceneConfig())
+    spec.delete(spec.equality("suction"))
+    for body in ("window", "buck"):
+        spec.delete(spec.body(body))
+    for cam in list(spec.cameras):
+        spec.delete(cam)
+    return spec.compile()
 
 
 def _solve_ik(
