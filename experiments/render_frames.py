@@ -5,7 +5,7 @@ along the insertion axis (suction on), and saves its observations, i.e. exactly 
 uint8 images the policy receives:
   <out>/wrist_<k>.png, <out>/side_<k>.png   native 128x128 frames at a few steps k
   <out>/pair_<k>.png                       wrist | side side by side, scaled up for viewing
-  <out>/rollout.gif                        every step, wrist | side, scaled up
+  <out>/rollout.gif                        every step, wrist | side
 
 Needs Pillow (a dependency of matplotlib) for PNG and GIF. On CPU the first step compiles for a
 few minutes.
@@ -69,7 +69,8 @@ def main() -> None:
     p.add_argument("--pos-offset", default="0,0,0", help="start offset from staging (m, world)")
     p.add_argument("--rot-offset", default="0,0,0", help="start rotation vector (deg, world)")
     p.add_argument("--keyframes", default="0,mid,last", help="steps saved as PNG")
-    p.add_argument("--scale", type=int, default=3, help="upscaling of pair_*.png and the GIF")
+    p.add_argument("--scale", type=int, default=2, help="upscaling of pair_*.png")
+    p.add_argument("--gif-scale", type=int, default=1, help="upscaling of the GIF")
     args = p.parse_args()
 
     env = WindowInsertionEnv(EnvConfig(obs_mode="pixels"))
@@ -84,7 +85,7 @@ def main() -> None:
         for cam in ("wrist", "side"):
             Image.fromarray(frames[k][cam]).save(out / f"{cam}_{k:03d}.png", optimize=True)
         pair(frames[k], args.scale).save(out / f"pair_{k:03d}.png", optimize=True)
-    gif = [pair(f, args.scale) for f in frames]
+    gif = [pair(f, args.gif_scale) for f in frames]
     gif[0].save(out / "rollout.gif", save_all=True, append_images=gif[1:], duration=100, loop=0)
     print(f"{len(frames)} frames (seated: {max(success) > 0}) written to {out}")
 
