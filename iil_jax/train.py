@@ -38,7 +38,7 @@ from iil_jax import checkpoint, evaluation
 from iil_jax import config as config_lib
 from iil_jax.agents import FlowBCAgent, QCFQLAgent, SACAgent
 from iil_jax.data import replay
-from iil_jax.envs import ACTION_DIM, BatchEnv, WindowInsertionEnv
+from iil_jax.envs import ACTION_DIM, BatchEnv, InitialCondition, WindowInsertionEnv
 from iil_jax.installer import sharing
 from iil_jax.installer.expert import Installer
 from iil_jax.installer.predicates import HUMAN_AIM
@@ -96,7 +96,10 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
     control = sharing.ControlSharing(installer, benv)
     agent_cls = AGENTS[cfg.method["agent"]]
     b = benv.num_envs
-    demo_steps = math.ceil(cfg.train.num_demos / b) * cfg.env.horizon
+    # Stage I records about num_demos episodes, as the paper's installer does, not one per world
+    # of a large batch: each demo world runs whole horizons, restarting when it seats
+    demo_env = BatchEnv(env, min(b, cfg.train.num_demos))
+    demo_steps = math.ceil(cfg.train.num_demos / demo_env.num_envs) * cfg.env.horizon
 
     def init(key: jax.Array):
         """-> (agent, online buffer, collector) for one seed."""
@@ -119,17 +122,17 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
 
     def stage_one(key: jax.Array):
         """Stage I data: the expert alone for `demo_steps` lockstep steps -> offline buffer."""
-        carry = init_carry(demonstrator, benv, key)
-        _, rec = expert_rollout(demonstrator, benv, carry, demo_steps)
+        carry = init_carry(demonstrator, demo_env, key)
+        _, rec = expert_rollout(demonstrator, demo_env, carry, demo_steps)
         keys = ("obs", "action", "reward", "terminated", "truncated", "next_obs")
         trans = {k: rec[k] for k in keys}
         trans["intervened"] = jnp.zeros_like(rec["terminated"])  # demos are not takeovers
-        offline = replay.init(jax.tree.map(lambda x: x[0], trans), demo_steps * b)
+        offline = replay.init(jax.tree.map(lambda x: x[0], trans), demo_steps * demo_env.num_envs)
         offline = replay.insert_sequence(offline, trans)
         stats = {
             "train/demo_episodes_seated": jnp.sum(rec["success"]),
             "train/demo_episodes": jnp.sum(rec["terminated"] | rec["truncated"]),
-            "train/demo_transitions": jnp.asarray(demo_steps * b),
+            "train/demo_transitions": jnp.asarray(demo_steps * demo_env.num_envs),
         }
         return offline, stats
 
@@ -185,11 +188,16 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
 
     eval_env = BatchEnv(env, cfg.train.eval_episodes)
 
-    def evaluate(agent, key: jax.Array):
-        """Held-out episodes, one per world, no auto-reset; the agent alone (no installer)."""
+    def evaluate(agent, key: jax.Array, init: InitialCondition | None = None):
+        """Held-out episodes, one per world, no auto-reset; the agent alone (no installer).
+
+        `init` (one `InitialCondition`, unbatched) pins every episode's start; by default each
+        draws the scene's randomisation from `key`."""
         key_reset, key_act = jax.random.split(key)
-        state = eval_env.reset(key_reset)
         n = eval_env.num_envs
+        if init is not None:
+            init = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), init)
+        state = eval_env.reset(key_reset, init)
 
         def cond(carry):
             state, finished, *_ = carry
@@ -281,7 +289,7 @@ def make_train(cfg: config_lib.Config, num_seeds: int = 1) -> types.SimpleNamesp
             jax.vmap(p.update, in_axes=(0, 0, 0, 0, None, None)), static_argnums=(4, 5)
         )
         # every seed is judged on the same held-out episodes
-        phases.evaluate = jax.jit(jax.vmap(p.evaluate, in_axes=(0, None)))
+        phases.evaluate = jax.jit(jax.vmap(p.evaluate, in_axes=(0, None, None)))
     phases.num_seeds = num_seeds
     return phases
 

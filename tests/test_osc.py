@@ -36,9 +36,18 @@ def _random_states(env, n, seed=0, around_staging=False):
 
 @pytest.fixture(scope="module")
 def jit_dyn(env):
-    return jax.jit(
+    """The controller's terms as the env computes them (on the arm-only model)."""
+    return jax.jit(env.arm_dynamics)
+
+
+def test_arm_only_model_gives_the_full_models_terms(env, jit_dyn):
+    full = jax.jit(
         lambda qpos, qvel: osc.arm_dynamics(env.smooth_model, env._template, env.info, qpos, qvel)
     )
+    for d in _random_states(env, 4, seed=2):
+        q, v = jnp.asarray(d.qpos), jnp.asarray(d.qvel)
+        for a, b in zip(jit_dyn(q, v), full(q, v), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
 def test_jacobian_mass_bias_match_mujoco_c(env, jit_dyn):

@@ -164,6 +164,12 @@ class WindowInsertionEnv:
         # fresh kinematics for either backend); `step_model` is what advances the physics.
         self.smooth_model = mjx.put_model(self.mj_model, impl="jax")
         self._template = mjx.make_data(self.smooth_model)
+        # the controller's kinematics and dynamics, wherever they are recomputed from (qpos,
+        # qvel), run on the arm alone (identical terms, about half the work; see build_arm)
+        arm = scene.build_arm(cfg.scene)
+        assert arm.nq == arm.nv == ACTION_DIM and list(self.info.arm_qpos_adr) == list(range(7))
+        self.arm_model = mjx.put_model(arm, impl="jax")
+        self._arm_template = mjx.make_data(self.arm_model)
         if cfg.impl == "jax":
             self.step_model = self.smooth_model
             self._step_template = self._template
@@ -196,6 +202,13 @@ class WindowInsertionEnv:
     @property
     def action_size(self) -> int:
         return ACTION_DIM
+
+    def arm_dynamics(self, qpos: jax.Array, qvel: jax.Array) -> osc.ArmDynamics:
+        """Tcp pose, Jacobians, arm mass matrix and bias at the full model's (qpos, qvel)."""
+        arm = self.info.arm_qpos_adr
+        return osc.arm_dynamics(
+            self.arm_model, self._arm_template, self.info, qpos[arm], qvel[self.info.arm_dof_adr]
+        )
 
     def observation_spec(self) -> dict[str, tuple[tuple[int, ...], Any]]:
         """Shapes and dtypes of `State.obs` for this obs_mode."""
@@ -233,9 +246,7 @@ class WindowInsertionEnv:
 
         def body(q, _):
             qpos = self._template.qpos.at[info.arm_qpos_adr].set(q)
-            dyn = osc.arm_dynamics(
-                self.smooth_model, self._template, info, qpos, self._template.qvel
-            )
+            dyn = self.arm_dynamics(qpos, self._template.qvel)
             err = jnp.concatenate(
                 [tcp_pos - dyn.tcp_pos, osc.orientation_error(tcp_quat, dyn.tcp_quat)]
             )
@@ -263,7 +274,7 @@ class WindowInsertionEnv:
         data = self._step_template.replace(qpos=qpos)
         data = mjx.forward(m, data)
         attached = jnp.array(True)
-        dyn = osc.arm_dynamics(self.smooth_model, self._template, info, data.qpos, data.qvel)
+        dyn = self.arm_dynamics(data.qpos, data.qvel)
         state_info = {
             "step": jnp.zeros((), jnp.int32),
             "attached": attached,
@@ -301,7 +312,7 @@ class WindowInsertionEnv:
         smooth functions (see `osc.arm_dynamics`), then the impl's `mjx.step` runs.
         """
         if self.cfg.impl != "jax":
-            dyn = osc.arm_dynamics(self.smooth_model, self._template, self.info, d.qpos, d.qvel)
+            dyn = self.arm_dynamics(d.qpos, d.qvel)
             return mjx.step(m, d.replace(ctrl=control(dyn, d)))
         d = mjx.fwd_velocity(m, mjx.fwd_position(m, d))
         d = d.replace(ctrl=control(osc.arm_terms(m, d, self.info), d))
@@ -315,7 +326,7 @@ class WindowInsertionEnv:
         c, info = self.cfg, self.info
         action = jnp.clip(jnp.nan_to_num(action), -1.0, 1.0)
         data = state.data
-        dyn = osc.arm_dynamics(self.smooth_model, self._template, info, data.qpos, data.qvel)
+        dyn = self.arm_dynamics(data.qpos, data.qvel)
 
         # target pose from the *current* pose, kept inside the workspace box
         centre = jnp.asarray(info.staging_pos - info.insertion_axis * info.grasp_offset)
@@ -355,9 +366,7 @@ class WindowInsertionEnv:
         # a diverged world keeps its last finite state (then the batch wrapper resets it), so no
         # NaN ever reaches an observation, a reward or the replay buffer
         new_data = _where_data(diverged, data, new_data)
-        new_dyn = osc.arm_dynamics(
-            self.smooth_model, self._template, info, new_data.qpos, new_data.qvel
-        )
+        new_dyn = self.arm_dynamics(new_data.qpos, new_data.qvel)
         summary = self._summarise(new_data, new_dyn, attached)
         success = summary["success"] & ~diverged
         dropped = summary["dropped"] & ~diverged

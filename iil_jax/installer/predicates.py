@@ -269,7 +269,7 @@ def observe(env: WindowInsertionEnv, state: State) -> Cues:
     if "state" in state.obs:
         return cues_from_state_obs(state.obs["state"])
     info = env.info
-    dyn = osc.arm_dynamics(env.smooth_model, env._template, info, state.data.qpos, state.data.qvel)
+    dyn = env.arm_dynamics(state.data.qpos, state.data.qvel)
     s = env._summarise(state.data, dyn, state.info["attached"])
     pa = info.panel_qpos_adr
     rot = osc.quat_to_mat(dyn.tcp_quat)
