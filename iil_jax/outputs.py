@@ -127,14 +127,17 @@ class RunLogger:
     def progress(self, stage: str, epoch: int, total: int, step: int, rows: list[dict]) -> None:
         """One live line per epoch: steps, success and intervention rate (mean over seeds),
         throughput and the time left."""
-        mean = lambda k: float(np.nanmean([r[k] for r in rows])) if rows else math.nan
+        def mean(key: str) -> float:
+            vals = [r[key] for r in rows if not math.isnan(r[key])]
+            return float(np.mean(vals)) if vals else math.nan  # nan: no episode ended yet
+
         elapsed = self._elapsed()
         eta = elapsed / max(epoch, 1) * (total - epoch)
-        with np.errstate(all="ignore"):
-            sr = mean("train/success_rate")
+        sr = mean("train/success_rate")
+        sr_text = "   n/a" if math.isnan(sr) else f"{sr:6.1%}"  # no episode ended this epoch
         self.console(
             f"[{stage:>8s}] epoch {epoch:>4d}/{total}  step {step:>9,d}  "
-            f"train success {sr:6.1%}  interventions {mean('installer/intervention_rate'):5.1%}  "
+            f"train success {sr_text}  interventions {mean('installer/intervention_rate'):5.1%}  "
             f"{mean('time/env_steps_per_s'):8,.0f} steps/s  ETA {eta / 60:5.1f} min"
         )
 
