@@ -1,0 +1,242 @@
+"""`python -m iil_jax.evaluate`: the report it writes, pinned starts, seed sweeps, and exit 2 with
+the reason for checkpoints it cannot use.
+
+The checkpoints are built without training (nothing here judges a policy's quality): a freshly
+created agent of the tiny test config, saved the way `train.run` saves, with a state item of the
+right structure filled with zeros (evaluation restores only the agent). So the whole file
+compiles one MJX program, the evaluation loop, shared by every fast test; the video and the
+comparison with the trainer's own evaluation compile more and are marked slow.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from iil_jax import checkpoint, evaluate, evaluation, train
+from iil_jax import config as config_lib
+from iil_jax.envs import ACTION_DIM
+from iil_jax.installer.predicates import HAZARDS
+
+from .test_train import TINY
+
+EPISODES = 2  # the tiny config's eval_episodes: the program the trainer compiles is the same size
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _trace_each_config_once():
+    """`restore_agent` traces the whole initial training state (`train.abstract_train_state`,
+    ~15 s per config on 2 CPU cores, 3x that vmapped over seeds) on every call; it is a pure
+    function of (config, seeds), so this module's many CLI calls share one trace per config."""
+    with pytest.MonkeyPatch.context() as mp:
+        cached = functools.lru_cache(maxsize=None)(train.abstract_train_state)
+        mp.setattr(train, "abstract_train_state", cached)
+        yield
+
+
+def _zeros(abstract):
+    """Concrete zeros shaped like an abstract tree (typed PRNG keys included)."""
+    key_shape = jax.random.key_data(jax.random.key(0)).shape
+
+    def leaf(s):
+        if jax.dtypes.issubdtype(s.dtype, jax.dtypes.prng_key):
+            return jax.random.wrap_key_data(jnp.zeros((*s.shape, *key_shape), jnp.uint32))
+        return jnp.zeros(s.shape, s.dtype)
+
+    return jax.tree.map(leaf, abstract)
+
+
+def _save_run(run_dir, cfg, seeds, meta_config=None):
+    """A run directory holding checkpoint 0 of freshly created agents (one per seed)."""
+    abstract_agent, abstract_state = train.abstract_train_state(cfg, len(seeds))
+    obs = _zeros(abstract_state.collector.share.env.obs)
+    if len(seeds) > 1:
+        obs = jax.tree.map(lambda x: x[0], obs)
+    agent_cls = train.AGENTS[cfg.method["agent"]]
+    agents = [agent_cls.create(jax.random.key(s), obs, ACTION_DIM, cfg.agent) for s in seeds]
+    agent = agents[0] if len(seeds) == 1 else jax.tree.map(lambda *x: jnp.stack(x), *agents)
+    jax.tree.map(lambda a, b: np.testing.assert_equal(a.shape, b.shape), agent, abstract_agent)
+    meta = {
+        "config": meta_config or config_lib.to_dict(cfg),
+        "seeds": list(seeds),
+        "env_steps": 0,
+        "logger": {},
+    }
+    mngr = checkpoint.manager(run_dir / checkpoint.CHECKPOINT_DIR)
+    checkpoint.save(mngr, 0, agent, _zeros(abstract_state), meta)
+    return run_dir
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """{'single': a one-seed run dir, 'sweep': a two-seed run dir, 'config': their config}."""
+    cfg = config_lib.load_config(train.DEFAULT_CONFIG, TINY)
+    root = tmp_path_factory.mktemp("runs")
+    return {
+        "config": cfg,
+        "single": _save_run(root / "single", cfg, (0,)),
+        "sweep": _save_run(root / "sweep", cfg, (3, 4)),
+    }
+
+
+def _cli(*args):
+    return evaluate.main([*map(str, args), "--episodes", str(EPISODES), "--no-compile-cache"])
+
+
+def test_cli_writes_the_report_as_json(runs, tmp_path, capsys):
+    t0 = time.perf_counter()
+    out = tmp_path / "report.json"
+    assert _cli(runs["single"], "--out", out) == 0
+    printed = capsys.readouterr().out
+    r = json.loads(out.read_text())
+    assert r["episodes"] == EPISODES and r["seeds"] == [0] and r["checkpoint_step"] == 0
+    assert r["condition"] == {"randomised": list(evaluate.PIN_FIELDS)}
+    (s,) = r["per_seed"]
+    assert s["episodes"] == EPISODES
+    assert s["successes"] + sum(s["failures"].values()) == EPISODES
+    assert set(s["failures"]) == set(evaluation.FAILURE_MODES)
+    assert 0.0 <= s["success_ci95"][0] <= s["success_rate"] <= s["success_ci95"][1] <= 1.0
+    assert set(s["time_to_seat_s"]) == {"mean", "median"}
+    assert set(s["hazards"]) == set(HAZARDS)
+    for h in s["hazards"].values():
+        assert 0 <= h["episodes"] <= EPISODES and h["steps"] >= h["episodes"]
+    ep = s["per_episode"]
+    assert len(ep["outcome"]) == len(ep["steps"]) == EPISODES
+    assert all(1 <= n <= runs["config"].env.horizon for n in ep["steps"])
+    for k in HAZARDS:
+        assert sum(ep["hazard_steps"][k]) == s["hazards"][k]["steps"]
+        assert all(0 <= n <= m for n, m in zip(ep["hazard_steps"][k], ep["steps"], strict=True))
+    cfg = runs["config"].env
+    assert np.all(np.abs(ep["start"]["pos_offset_mm"]) <= cfg.pos_noise * 1000 + 1e-3)
+    assert np.all(np.abs(ep["start"]["rot_offset_deg"]) <= cfg.rot_noise_deg + 1e-3)
+    assert "95% CI" in printed and "hazards:" in printed and "time to seat" in printed
+    print(f"first evaluation (compiles the loop): {time.perf_counter() - t0:.0f} s")
+
+
+def test_default_out_goes_into_the_run_dir(runs, capsys):
+    before = set(runs["single"].glob("eval_*.json"))
+    # a checkpoints/<epoch>/ source names its run dir and its step
+    assert _cli(runs["single"] / "checkpoints" / "0") == 0
+    (new,) = set(runs["single"].glob("eval_*.json")) - before
+    assert json.loads(new.read_text())["checkpoint_step"] == 0
+    assert str(new) in capsys.readouterr().out
+
+
+def test_a_pinned_condition_pins_every_start(runs, tmp_path):
+    out = tmp_path / "pinned.json"
+    args = ("--pos-offset", "1,-2,0.5", "--rot-offset", "0,0,2", "--friction", "0.7")
+    assert _cli(runs["single"], *args, "--out", out) == 0
+    r = json.loads(out.read_text())
+    assert r["condition"] == {
+        "randomised": [],
+        "pos_offset_mm": [1.0, -2.0, 0.5],
+        "rot_offset_deg": [0.0, 0.0, 2.0],
+        "friction": 0.7,
+    }
+    start = r["per_seed"][0]["per_episode"]["start"]
+    np.testing.assert_allclose(start["pos_offset_mm"], [[1.0, -2.0, 0.5]] * EPISODES, atol=1e-3)
+    np.testing.assert_allclose(start["rot_offset_deg"], [[0.0, 0.0, 2.0]] * EPISODES, atol=1e-3)
+    np.testing.assert_allclose(start["friction"], 0.7, atol=1e-4)
+    # pinning one part leaves the rest random: friction pinned, pose still drawn per episode
+    assert _cli(runs["single"], "--friction", "0.5", "--out", out) == 0
+    r = json.loads(out.read_text())
+    start = r["per_seed"][0]["per_episode"]["start"]
+    assert r["condition"]["randomised"] == ["pos_offset", "rot_offset_deg"]
+    np.testing.assert_allclose(start["friction"], 0.5, atol=1e-4)
+    assert start["pos_offset_mm"][0] != start["pos_offset_mm"][1]
+
+
+def test_a_sweep_evaluates_every_seed_or_the_one_asked_for(runs, tmp_path):
+    out = tmp_path / "sweep.json"
+    assert _cli(runs["sweep"], "--out", out) == 0
+    r = json.loads(out.read_text())
+    assert r["seeds"] == [3, 4] and "success_rate_std" in r
+    # every seed sees the same held-out starts
+    a, b = (s["per_episode"]["start"] for s in r["per_seed"])
+    assert a == b
+    assert _cli(runs["sweep"], "--seed-index", "1", "--out", out) == 0
+    assert json.loads(out.read_text())["seeds"] == [4]
+
+
+def test_unusable_checkpoints_and_arguments_exit_2_with_the_reason(runs, tmp_path, capsys):
+    cases = [
+        ((tmp_path / "nowhere",), "no checkpoints found"),
+        ((runs["single"], "--checkpoint-step", "7"), "no checkpoint 7"),
+        ((runs["sweep"], "--seed-index", "2"), "--seed-index 2"),
+        ((runs["single"], "--rot-offset", "0,0,30"), "leading corner"),
+        ((runs["single"], "--pos-offset", "1,2"), "--pos-offset"),
+    ]
+    # a checkpoint written by another config: its agent's networks are narrower than the saved
+    # config says
+    other = config_lib.to_dict(runs["config"])
+    other["agent"]["actor_hidden_dims"] = [64, 64]
+    _save_run(tmp_path / "mismatched", runs["config"], (0,), meta_config=other)
+    cases.append(((tmp_path / "mismatched",), "this config builds"))
+    # a corrupt one: the metadata file is garbage
+    corrupt = _save_run(tmp_path / "corrupt", runs["config"], (0,))
+    for f in (corrupt / "checkpoints" / "0" / "meta").iterdir():
+        f.write_text("{not json")
+    cases.append(((corrupt,), "unreadable"))
+    for args, message in cases:
+        assert _cli(*args) == 2, args
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and message in err, (args, err)
+
+
+def test_video_falls_back_to_gif_without_an_mp4_encoder(tmp_path, monkeypatch, capsys):
+    from PIL import Image, ImageSequence
+
+    frames = [Image.new("RGB", (33, 21), (i * 40, 0, 0)) for i in range(3)]
+    monkeypatch.setattr(evaluate.shutil, "which", lambda _: None)
+    monkeypatch.setitem(sys.modules, "imageio", None)  # import fails
+    monkeypatch.setitem(sys.modules, "imageio.v2", None)
+    written = evaluate.write_video(frames, tmp_path / "clip.mp4", 10, [1, 1, 4])
+    assert written == tmp_path / "clip.gif" and written.is_file()
+    assert "no MP4 encoder" in capsys.readouterr().err
+    img = Image.open(written)
+    assert img.n_frames == 3
+    assert [f.info["duration"] for f in ImageSequence.Iterator(img)] == [100, 100, 400]
+
+
+@pytest.mark.slow  # compiles the video rollout and the ray caster (~3-6 min on 2 CPU cores)
+def test_video_shows_each_episode_to_its_end(runs, tmp_path):
+    from PIL import Image, ImageSequence
+
+    out, gif = tmp_path / "report.json", tmp_path / "clip.gif"
+    args = ("--video", gif, "--video-episodes", "2", "--video-size", "32", "--out", out)
+    assert _cli(runs["single"], *args) == 0
+    v = json.loads(out.read_text())["video"]
+    assert v["path"] == str(gif) and len(v["episodes"]) == 2
+    # every step of each episode and its first frame, the last one held a little longer
+    assert v["frames"] == sum(e["steps"] + 1 for e in v["episodes"])
+    dt = runs["config"].env.control_dt
+    held = v["frames"] + 2 * (evaluate.HOLD_LAST - 1)
+    assert v["duration_s"] == pytest.approx(held * dt)
+    img = Image.open(gif)
+    assert img.size == (2 * 32 + 4, 32 + 18)
+    # Pillow merges identical consecutive frames into one longer one: compare the total time
+    total_ms = sum(f.info["duration"] for f in ImageSequence.Iterator(img))
+    assert total_ms == pytest.approx(held * dt * 1000)
+
+
+@pytest.mark.slow  # compiles the trainer's evaluation program as well (~2-5 min)
+def test_unpinned_episodes_equal_the_trainers_held_out_evaluation(runs):
+    cfg = runs["config"]
+    _, agent = checkpoint.restore_agent(runs["single"])
+    phases = train.make_train(cfg)
+    key = jax.random.key(cfg.train.eval_seed)
+    theirs = jax.device_get(phases.evaluate(agent, key))
+    ours = jax.device_get(
+        evaluate.make_evaluate(cfg, EPISODES)(agent, key, *evaluate.Condition().arrays())
+    )
+    for k in ("success", "steps"):
+        np.testing.assert_array_equal(ours[k], theirs[k])
+    for k, v in theirs["metrics"].items():
+        np.testing.assert_allclose(ours["metrics"][k], v, rtol=1e-5, atol=1e-6, err_msg=k)
