@@ -389,6 +389,24 @@ def augment_observations(
     return out
 
 
+def augment_batch(
+    key: jax.Array, batch: Mapping[str, Any], encoder: EncoderConfig, pad: int
+) -> dict[str, Any]:
+    """Random-crop the cameras of ``observations`` and ``next_observations`` (no-op for state)."""
+    batch = dict(batch)
+    if pad <= 0 or not has_images(batch["observations"], encoder):
+        return batch
+    key_obs, key_next = jax.random.split(key)
+    batch["observations"] = augment_observations(
+        key_obs, batch["observations"], encoder.image_keys, pad
+    )
+    if "next_observations" in batch:
+        batch["next_observations"] = augment_observations(
+            key_next, batch["next_observations"], encoder.image_keys, pad
+        )
+    return batch
+
+
 # ----------------------------------------------------------------------------------------------
 # Learner utilities shared by the agents
 # ----------------------------------------------------------------------------------------------
@@ -413,24 +431,6 @@ def masked_mean(values: jax.Array, weights: jax.Array) -> jax.Array:
     """``sum(values * weights) / max(sum(weights), 1)``: a mean over the kept entries only."""
     weights = jnp.broadcast_to(weights, values.shape)
     return jnp.sum(values * weights) / jnp.maximum(jnp.sum(weights), 1.0)
-
-
-def augment_batch(
-    key: jax.Array, batch: Mapping[str, Any], encoder: EncoderConfig, pad: int
-) -> dict[str, Any]:
-    """Random-crop the cameras of ``observations`` and ``next_observations`` (no-op for state)."""
-    batch = dict(batch)
-    if pad <= 0 or not has_images(batch["observations"], encoder):
-        return batch
-    key_obs, key_next = jax.random.split(key)
-    batch["observations"] = augment_observations(
-        key_obs, batch["observations"], encoder.image_keys, pad
-    )
-    if "next_observations" in batch:
-        batch["next_observations"] = augment_observations(
-            key_next, batch["next_observations"], encoder.image_keys, pad
-        )
-    return batch
 
 
 def critic_weight(batch: Mapping[str, Any]) -> jax.Array:

@@ -1,0 +1,31 @@
+# Ours (full) from pixels: QC-FQL (h = 10) with installer control sharing, the policy seeing the
+# wrist and side cameras (128x128 RGB) plus the 18-D proprio through the ResNet-10 encoder, with
+# random-crop augmentation (agent.augment_pad). GPU scale: one H100, about an hour.
+#
+# Memory. One pixel observation is ~96 KiB (98,376 bytes: two 128x128x3 uint8 images + 18 float32),
+# stored once per step (next frames are not duplicated; README, Pixel observations):
+#   online buffer  200,000 x ~96 KiB             ~19.7 GB
+#   final frames   24 per world x 256 worlds     ~0.6 GB  (replay.init: rows // 32 for images)
+#   demos          20 worlds x 600 steps          ~1.2 GB
+# ~21.5 GB, and ~42 GB at peak while collecting, since the collection program writes a new
+# buffer while the old one is still live (it is not donated). That fits an 80 GB H100 with room
+# for the encoders' activations; 200,000 is also HIL-SERL's buffer size.
+train:
+  method: qc_fql
+  num_demos: 20
+  bc_steps: 2000
+  warmup_steps: 5120            # one epoch of 256 worlds x 20 steps
+  online_steps: 1000000
+  steps_per_epoch: 20
+  updates_per_epoch: 100        # UTD 100 / (256 x 20) ~ 0.02: pixel updates cost far more than state
+  buffer_capacity: 200000       # see Memory above
+  checkpoint_buffer: false      # a ~20 GB buffer per checkpoint would fill the disk
+  eval_every: 10
+  eval_episodes: 128            # rendered too: kept smaller than the state config's 256
+  time_limit_min: 60            # the issue's budget: checkpoint and final eval after an hour
+env:
+  num_envs: 256
+  obs_mode: pixels
+agent:
+  horizon: 10
+  augment_pad: 4                # DrQ / HIL-SERL: 4 px edge padding, per-sample random crop

@@ -1,0 +1,91 @@
+"""The pixel path end to end: the full method from the two cameras, through every stage."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from iil_jax import checkpoint, train
+from iil_jax import config as config_lib
+from iil_jax.data import replay
+from iil_jax.envs.window_insertion import IMAGE_SHAPE
+
+BC_STEPS, UPDATES = 4, 2
+TINY_PIXELS = [
+    "train.num_demos=2",
+    f"train.bc_steps={BC_STEPS}",
+    "train.warmup_steps=20",
+    "train.online_steps=20",
+    "train.steps_per_epoch=10",
+    f"train.updates_per_epoch={UPDATES}",
+    "train.buffer_capacity=200",
+    "train.eval_episodes=2",
+    "train.time_limit_min=0",
+    "env.num_envs=2",
+    "env.horizon=20",
+    "agent.actor_hidden_dims=[16,16]",
+    "agent.critic_hidden_dims=[16,16]",
+    "agent.flow_steps=2",
+    "agent.batch_size=4",
+    "agent.encoder.stem_width=8",
+    "agent.encoder.stage_widths=[8,8,8,8]",
+    "agent.encoder.norm_groups=2",
+    "agent.encoder.spatial_features=2",
+    "agent.encoder.bottleneck_dim=16",
+    "agent.encoder.fusion_dims=[16]",
+]
+
+
+def test_pixel_config_loads_and_its_buffer_fits_an_h100():
+    cfg = config_lib.load_config("configs/qc_fql_pixels.yaml")
+    assert cfg.train.method == "qc_fql" and cfg.env.obs_mode == "pixels"
+    assert cfg.agent.horizon == 10 and cfg.agent.augment_pad == 4
+    b = cfg.env.num_envs
+    obs = {
+        "proprio": jnp.zeros((b, 18)),
+        "wrist": jnp.zeros((b, *IMAGE_SHAPE), jnp.uint8),
+        "side": jnp.zeros((b, *IMAGE_SHAPE), jnp.uint8),
+    }
+    example = {
+        "obs": obs, "next_obs": obs, "action": jnp.zeros((b, 7)), "reward": jnp.zeros(b),
+        "terminated": jnp.zeros(b, bool), "truncated": jnp.zeros(b, bool),
+        "intervened": jnp.zeros(b, bool),
+    }  # fmt: skip
+    # shapes only: nothing is allocated
+    buffer = jax.eval_shape(lambda: replay.init(example, cfg.train.buffer_capacity))
+    size = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(buffer))
+    per_transition = size / cfg.train.buffer_capacity
+    assert 96 * 1024 < per_transition < 100 * 1024  # one frame per step, ~3% of final frames
+    # the collection program holds the old and the new buffer: twice this must leave room
+    assert 2 * size < 42e9, size
+
+
+@pytest.mark.slow  # tens of minutes on 2 CPU cores: MJX and the ray caster in every program
+def test_tiny_pixel_run_of_the_full_method_writes_every_output(tmp_path):
+    """configs/qc_fql_pixels.yaml shrunk: uint8 cameras into the buffer, random crops and the
+    ResNet encoders in BC and online updates, the pixel policy acting and evaluated."""
+    code = train.main(
+        ["--no-compile-cache", "--config", "configs/qc_fql_pixels.yaml", "--set", *TINY_PIXELS,
+         f"train.run_dir={tmp_path}"]
+    )  # fmt: skip
+    assert code == 0
+    (run_dir,) = list(tmp_path.iterdir())
+    for name in ("config.yaml", "metrics.jsonl", "metrics.csv", "curves.png", "final_eval.json"):
+        assert (run_dir / name).is_file(), name
+    saved = checkpoint.read_meta(run_dir)["config"]
+    assert saved["env"]["obs_mode"] == "pixels" and saved["agent"]["augment_pad"] == 4
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert {"demos", "bc", "after_bc", "warmup", "online", "final"} <= {r["stage"] for r in rows}
+    for r in rows:
+        for k, v in r.items():
+            if isinstance(v, float) and k not in ("train/success_rate", "eval/time_to_seat_s"):
+                assert math.isfinite(v), (k, r["stage"])
+    (online,) = [r for r in rows if r["stage"] == "online"]
+    assert online["train/gradient_steps"] == BC_STEPS + UPDATES
+    assert math.isfinite(online["critic/loss"]) and math.isfinite(online["actor/flow_loss"])
+    final = json.loads((run_dir / "final_eval.json").read_text())
+    assert final["eval/episodes"] == 2 and 0.0 <= final["eval/success_rate"] <= 1.0
