@@ -66,16 +66,23 @@ def from_raw(raw: Any, abstract: Any) -> Any:
     return jax.tree.map(leaf, raw, abstract)
 
 
-def checkpoint_root(path: str | Path) -> Path:
-    """`path` is a run directory or its `checkpoints/` directory; returns the latter."""
+def locate(path: str | Path, step: int | None = None) -> tuple[Path, int | None]:
+    """(checkpoints directory, step) of `path`: a run directory, its `checkpoints/`, or one
+    checkpoint's `checkpoints/<step>/` (which names the step, unless `step` is given)."""
     path = Path(path)
     if (path / CHECKPOINT_DIR).is_dir():
-        return path / CHECKPOINT_DIR
+        return path / CHECKPOINT_DIR, step
     if path.name == CHECKPOINT_DIR and path.is_dir():
-        return path
-    if path.parent.name == CHECKPOINT_DIR and path.is_dir():  # one step's directory
-        return path.parent
+        return path, step
+    if path.parent.name == CHECKPOINT_DIR and path.is_dir() and path.name.isdigit():
+        return path.parent, int(path.name) if step is None else step
     raise CheckpointError(f"{path}: no checkpoints found (expected {path / CHECKPOINT_DIR}/)")
+
+
+def checkpoint_root(path: str | Path) -> Path:
+    """`path` is a run directory, its `checkpoints/` directory or one step's; returns the
+    `checkpoints/` directory."""
+    return locate(path)[0]
 
 
 def manager(root: str | Path, max_to_keep: int = 3, read_only: bool = False):
@@ -127,7 +134,7 @@ def read_meta(path: str | Path, step: int | None = None) -> dict[str, Any]:
     """The JSON metadata of the latest (or given) checkpoint under `path`."""
     import orbax.checkpoint as ocp
 
-    root = checkpoint_root(path)
+    root, step = locate(path, step)
     step = latest_step(root, step)
     mngr = manager(root, read_only=True)
     try:
@@ -185,7 +192,7 @@ def restore(
     `abstract_*` are typed trees of `jax.ShapeDtypeStruct` (from `jax.eval_shape`)."""
     import orbax.checkpoint as ocp
 
-    root = checkpoint_root(path)
+    root, step = locate(path, step)
     step = latest_step(root, step)
     meta = read_meta(root, step)
     mngr = manager(root, read_only=True)
@@ -228,11 +235,13 @@ def restore_agent(path: str | Path, step: int | None = None) -> tuple[Any, Any]:
     from iil_jax import config as config_lib
     from iil_jax import train
 
-    meta = read_meta(path, step)
+    root, step = locate(path, step)
+    step = latest_step(root, step)
+    meta = read_meta(root, step)
     try:
         cfg = config_lib.build_config(meta["config"])
     except (KeyError, config_lib.ConfigError) as e:
         raise CheckpointError(f"{path}: the saved config is not valid for this version: {e}") from e
     abstract_agent, _ = train.abstract_train_state(cfg, len(meta.get("seeds", [0])))
-    agent, _, _ = restore(path, abstract_agent, None, step)
+    agent, _, _ = restore(root, abstract_agent, None, step)
     return cfg, agent

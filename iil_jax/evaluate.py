@@ -145,63 +145,16 @@ def make_evaluate(cfg: config_lib.Config, n: int):
     """Jitted ``evaluate(agent, key, pin, mask) -> dict`` of ``n`` held-out episodes (cached per
     config: evaluating another checkpoint or condition of the same run compiles nothing new).
 
-    The loop is the trainer's (`train._pure_phases.evaluate`) plus per-step hazard counts; one
-    program serves randomised and pinned starts (`pin`, `mask` are traced). Outputs, leaves
-    ``[n]`` unless noted: success, steps, metrics (final env metrics), info (terminated,
-    truncated, diverged), hazard_steps {name: int32}, peak_force (N), start (the episodes'
-    InitialCondition, leaves ``[n, 3]`` / ``[n, 5]``)."""
-    phases = train.make_train(cfg)  # host-side build only: its jitted phases are never called
-    env, h, icfg = phases.env, phases.horizon, cfg.installer
-    benv = BatchEnv(env, n)
+    The episode loop is the trainer's own (`train.make_train(cfg).evaluate`, which also counts
+    hazards per step); this adds the partially pinned starts: one program serves randomised and
+    pinned starts (`pin`, `mask` are traced). Outputs as the trainer's, plus ``start`` (the
+    episodes' InitialCondition, leaves ``[n, 3]`` / ``[n, 5]``). `cfg.train.eval_episodes`
+    must be `n`."""
+    phases = train.make_train(cfg)
 
     def evaluate(agent, key, pin, mask):
-        key_reset, key_act = jax.random.split(key)
-        init = starts(env, key_reset, n, pin, mask)
-        state = benv.reset(key_reset, init)
-
-        def cond(carry):
-            state, finished = carry[0], carry[1]
-            return ~jnp.all(finished) & (state.info["step"].max() < cfg.env.horizon)
-
-        def body(carry):
-            state, finished, success, steps, chunk, index, hazard, peak, key = carry
-            key, key_a = jax.random.split(key)
-            need = index >= h
-            chunk = jnp.where(need[:, None], agent.sample_actions(state.obs, key_a), chunk)
-            index = jnp.where(need, 0, index)
-            action = chunk.reshape(-1, h, ACTION_DIM)[jnp.arange(n), index]
-            nxt = benv._batched(env.step, state, action)  # no auto-reset: one episode per world
-            nxt = _freeze(finished, state, nxt, n)
-            live = ~finished
-            events = predicates.hazards(icfg, nxt.metrics, state.info["attached"])
-            hazard = {k: hazard[k] + (live & events[k]).astype(jnp.int32) for k in hazard}
-            peak = jnp.where(live, jnp.maximum(peak, nxt.metrics["env/max_contact_force"]), peak)
-            success = success | (live & (nxt.info["success"] > 0))
-            steps = steps + live.astype(jnp.int32)
-            finished = finished | (nxt.done > 0)
-            return nxt, finished, success, steps, chunk, index + 1, hazard, peak, key
-
-        carry = (
-            state,
-            jnp.zeros(n, bool),
-            jnp.zeros(n, bool),
-            jnp.zeros(n, jnp.int32),
-            jnp.zeros((n, h * ACTION_DIM)),
-            jnp.full((n,), h, jnp.int32),
-            {k: jnp.zeros(n, jnp.int32) for k in predicates.HAZARDS},
-            state.metrics["env/max_contact_force"],
-            key_act,
-        )
-        state, _, success, steps, _, _, hazard, peak, _ = jax.lax.while_loop(cond, body, carry)
-        return {
-            "success": success,
-            "steps": steps,
-            "metrics": state.metrics,
-            "info": {k: state.info[k] for k in ("terminated", "truncated", "diverged")},
-            "hazard_steps": hazard,
-            "peak_force": peak,
-            "start": init,
-        }
+        init = starts(phases.env, jax.random.split(key)[0], n, pin, mask)
+        return {**phases.evaluate(agent, key, init), "start": init}
 
     return jax.jit(evaluate)
 

@@ -86,4 +86,8 @@ def summarise(out: dict[str, Any], full_depth: float, control_dt: float) -> dict
     m = out["metrics"]
     row["eval/final_depth_mm"] = float(np.mean(m["env/insertion_depth"]) * 1000.0)
     row["eval/final_contact_force_n"] = float(np.mean(m["env/max_contact_force"]))
+    if "hazard_steps" in out:  # hazard events over whole episodes (predicates.hazards)
+        for name, count in out["hazard_steps"].items():
+            row[f"eval/hazard_episodes/{name}"] = int((np.asarray(count) > 0).sum())
+        row["eval/peak_contact_force_n"] = float(np.max(out["peak_force"]))
     return row

@@ -39,7 +39,7 @@ from iil_jax import config as config_lib
 from iil_jax.agents import FlowBCAgent, QCFQLAgent, SACAgent
 from iil_jax.data import replay
 from iil_jax.envs import ACTION_DIM, BatchEnv, InitialCondition, WindowInsertionEnv
-from iil_jax.installer import sharing
+from iil_jax.installer import predicates, sharing
 from iil_jax.installer.expert import Installer
 from iil_jax.installer.predicates import HUMAN_AIM
 from iil_jax.installer.rollouts import expert_rollout, init_carry
@@ -191,11 +191,15 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
     def evaluate(agent, key: jax.Array, init: InitialCondition | None = None):
         """Held-out episodes, one per world, no auto-reset; the agent alone (no installer).
 
-        `init` (one `InitialCondition`, unbatched) pins every episode's start; by default each
-        draws the scene's randomisation from `key`."""
+        `init` pins the starts: one `InitialCondition` for every episode, or a batched one
+        (leaves with a leading `eval_episodes` axis); by default each episode draws the scene's
+        randomisation from `key`. Returns, leaves ``[n]``: success, steps, metrics (the final
+        env metrics), info (terminated, truncated, diverged), hazard_steps (per hazard of
+        `predicates.hazards`, steps on which it occurred) and peak_force (N, over the episode).
+        """
         key_reset, key_act = jax.random.split(key)
         n = eval_env.num_envs
-        if init is not None:
+        if init is not None and jnp.ndim(init.friction) == 1:
             init = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), init)
         state = eval_env.reset(key_reset, init)
 
@@ -204,7 +208,7 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
             return ~jnp.all(finished) & (state.info["step"].max() < cfg.env.horizon)
 
         def body(carry):
-            state, finished, success, steps, chunk, index, key = carry
+            state, finished, success, steps, chunk, index, hazard, peak, key = carry
             key, key_a = jax.random.split(key)
             need = index >= h
             chunk = jnp.where(need[:, None], agent.sample_actions(state.obs, key_a), chunk)
@@ -221,26 +225,36 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
                 state,
                 nxt,
             )
-            success = success | (~finished & (nxt.info["success"] > 0))
-            steps = steps + (~finished).astype(jnp.int32)
+            live = ~finished
+            events = predicates.hazards(cfg.installer, nxt.metrics, state.info["attached"])
+            hazard = {k: hazard[k] + (live & events[k]).astype(jnp.int32) for k in hazard}
+            peak = jnp.where(live, jnp.maximum(peak, nxt.metrics["env/max_contact_force"]), peak)
+            success = success | (live & (nxt.info["success"] > 0))
+            steps = steps + live.astype(jnp.int32)
             finished = finished | (nxt.done > 0)
-            return nxt, finished, success, steps, chunk, index + 1, key
+            return nxt, finished, success, steps, chunk, index + 1, hazard, peak, key
 
-        init = (
+        init_carry_ = (
             state,
             jnp.zeros(n, bool),
             jnp.zeros(n, bool),
             jnp.zeros(n, jnp.int32),
             jnp.zeros((n, h * ACTION_DIM)),
             jnp.full((n,), h, jnp.int32),
+            {k: jnp.zeros(n, jnp.int32) for k in predicates.HAZARDS},
+            state.metrics["env/max_contact_force"],
             key_act,
         )
-        state, _finished, success, steps, *_ = jax.lax.while_loop(cond, body, init)
+        state, _, success, steps, _, _, hazard, peak, _ = jax.lax.while_loop(
+            cond, body, init_carry_
+        )
         return {
             "success": success,
             "steps": steps,
             "metrics": state.metrics,
             "info": {k: state.info[k] for k in ("terminated", "truncated", "diverged")},
+            "hazard_steps": hazard,
+            "peak_force": peak,
         }
 
     return types.SimpleNamespace(
@@ -316,6 +330,7 @@ def _fold(keys: jax.Array, i: int) -> jax.Array:
     )
 
 
+@functools.lru_cache(maxsize=4)
 def abstract_train_state(cfg: config_lib.Config, num_seeds: int = 1) -> tuple[Any, RunState]:
     """Shapes and dtypes of (agent, RunState) for `cfg`, without running anything."""
     p = _pure_phases(cfg)

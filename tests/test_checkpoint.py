@@ -106,3 +106,15 @@ def test_other_format_versions_are_refused(tmp_path):
     mngr.wait_until_finished()
     with pytest.raises(ckpt.CheckpointError, match="format 99"):
         ckpt.read_meta(tmp_path)
+
+
+def test_a_step_directory_names_its_step(tmp_path):
+    mngr = ckpt.manager(tmp_path / "checkpoints")
+    for epoch in (0, 5):
+        s = _state()
+        s["step"] = jnp.int32(epoch)
+        ckpt.save(mngr, epoch, s["params"], s, {"seeds": [0]})
+    _, restored, meta = ckpt.restore(tmp_path / "checkpoints" / "0", *_abstract(_state()))
+    assert meta["epoch"] == 0 and int(restored["step"]) == 0
+    assert ckpt.read_meta(tmp_path / "checkpoints" / "5")["epoch"] == 5
+    assert ckpt.read_meta(tmp_path)["epoch"] == 5
