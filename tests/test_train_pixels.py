@@ -64,7 +64,7 @@ def test_pixel_config_loads_and_its_buffer_fits_an_h100():
     assert 2 * size < 42e9, size
 
 
-@pytest.mark.slow  # tens of minutes on 2 CPU cores: MJX and the ray caster in every program
+@pytest.mark.slow  # ~21 min on 2 shared CPU cores: MJX and the ray caster in every program
 def test_tiny_pixel_run_of_the_full_method_writes_every_output(tmp_path):
     """configs/qc_fql_pixels.yaml shrunk: uint8 cameras into the buffer, random crops and the
     ResNet encoders in BC and online updates, the pixel policy acting and evaluated."""
