@@ -290,14 +290,18 @@ def make_train(cfg: config_lib.Config, num_seeds: int = 1) -> types.SimpleNamesp
     if num_seeds == 1:
         phases.init = jax.jit(p.init)
         phases.stage_one = jax.jit(p.stage_one)
-        phases.collect = jax.jit(p.collect, static_argnums=4)
+        # the online buffer and the collector are donated: a collection epoch updates them in
+        # place instead of holding two copies (the buffer can be tens of GB with pixels)
+        phases.collect = jax.jit(p.collect, static_argnums=4, donate_argnums=(1, 2))
         phases.update = jax.jit(p.update, static_argnums=(4, 5))
         phases.evaluate = jax.jit(p.evaluate)
     else:
         phases.init = jax.jit(jax.vmap(p.init))
         phases.stage_one = jax.jit(jax.vmap(p.stage_one))
         phases.collect = jax.jit(
-            jax.vmap(p.collect, in_axes=(0, 0, 0, 0, None, None)), static_argnums=4
+            jax.vmap(p.collect, in_axes=(0, 0, 0, 0, None, None)),
+            static_argnums=4,
+            donate_argnums=(1, 2),
         )
         phases.update = jax.jit(
             jax.vmap(p.update, in_axes=(0, 0, 0, 0, None, None)), static_argnums=(4, 5)

@@ -183,8 +183,10 @@ def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     stages = {r["stage"] for r in rows}
     online = config_lib.METHODS[method]["online"]
-    assert ({"demos", "bc", "after_bc", "warmup", "online", "final"} if online else
-            {"demos", "bc", "final"}) <= stages  # fmt: skip
+    expected = {"demos", "after_bc", "warmup", "online", "final"} if online else {"demos", "final"}
+    if method != "hil_serl":  # SAC has no BC stage
+        expected.add("bc")
+    assert expected <= stages
     for r in rows:
         for k, v in r.items():
             if isinstance(v, float) and k not in ("train/success_rate", "eval/time_to_seat_s"):

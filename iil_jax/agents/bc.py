@@ -63,6 +63,11 @@ class FlowBCAgent(struct.PyTreeNode):
     policy: QCFQLAgent
     config: FlowBCConfig = struct.field(pytree_node=False)
 
+    @property
+    def step(self) -> jax.Array:
+        """Gradient steps taken (the wrapped policy's counter)."""
+        return self.policy.step
+
     @classmethod
     def create(
         cls,
