@@ -48,8 +48,13 @@ def bench_env(impl: str, batch: int, control_steps: int, repeats: int, batch_mod
     benv = BatchEnv(env)
     state = jax.jit(benv.reset)(jax.random.key(0))
     # a slow push with some noise: contact-rich, few resets
-    actions = jax.random.uniform(jax.random.key(1), (control_steps, batch, 7), minval=-0.3,
-                                 maxval=0.3).at[..., 0].add(0.4).at[..., 6].set(1.0)
+    actions = (
+        jax.random.uniform(jax.random.key(1), (control_steps, batch, 7), minval=-0.3, maxval=0.3)
+        .at[..., 0]
+        .add(0.4)
+        .at[..., 6]
+        .set(1.0)
+    )
 
     @jax.jit
     def run(state, actions):
@@ -67,14 +72,19 @@ def bench_env(impl: str, batch: int, control_steps: int, repeats: int, batch_mod
 
     def substeps(d):
         d = d.replace(ctrl=tau)
-        return jax.lax.scan(lambda d, _: (mjx.step(m, d), None), d, None,
-                            length=cfg.n_substeps * control_steps)[0]
+        return jax.lax.scan(
+            lambda d, _: (mjx.step(m, d), None), d, None, length=cfg.n_substeps * control_steps
+        )[0]
 
-    bare_fn = jax.jit(jax.vmap(substeps) if batched == "vmap" else
-                      (lambda d: jax.lax.map(substeps, d)))
+    bare_fn = jax.jit(
+        jax.vmap(substeps) if batched == "vmap" else (lambda d: jax.lax.map(substeps, d))
+    )
     bare = _time(bare_fn, state.data, repeats=repeats)
     return {
-        "impl": impl, "batch": batch, "batch_mode": batched, "compile_s": round(compile_s, 1),
+        "impl": impl,
+        "batch": batch,
+        "batch_mode": batched,
+        "compile_s": round(compile_s, 1),
         "env_control_steps_per_s": n_ctrl / sec,
         "env_physics_steps_per_s": n_ctrl * cfg.n_substeps / sec,
         "bare_physics_steps_per_s": n_ctrl * cfg.n_substeps / bare,
@@ -115,12 +125,16 @@ def main() -> None:
     threads = os.cpu_count() or 1
     c_rate = bench_mujoco_c(args.c_batch, args.c_steps, threads)
     device = jax.devices()[0]
-    print(f"device: {device.device_kind} ({jax.default_backend()}), host: {platform.processor()}, "
-          f"{threads} threads; jax {jax.__version__}, mujoco {mujoco.__version__}")
+    print(
+        f"device: {device.device_kind} ({jax.default_backend()}), host: {platform.processor()}, "
+        f"{threads} threads; jax {jax.__version__}, mujoco {mujoco.__version__}"
+    )
     print(f"MuJoCo C rollout, {threads} threads, {args.c_batch} worlds: {c_rate:,.0f} physics/s")
     rows = []
-    header = (f"{'impl':5s} {'B':>7s} {'mode':5s} {'compile s':>9s} {'env ctrl/s':>11s} "
-              f"{'env phys/s':>12s} {'bare phys/s':>12s} {'env/C':>7s} {'bare/C':>7s}")
+    header = (
+        f"{'impl':5s} {'B':>7s} {'mode':5s} {'compile s':>9s} {'env ctrl/s':>11s} "
+        f"{'env phys/s':>12s} {'bare phys/s':>12s} {'env/C':>7s} {'bare/C':>7s}"
+    )
     print(header)
     for impl in args.impl.split(","):
         for b in (int(x) for x in args.batch.split(",")):
@@ -128,14 +142,26 @@ def main() -> None:
             r["env_over_c"] = r["env_physics_steps_per_s"] / c_rate
             r["bare_over_c"] = r["bare_physics_steps_per_s"] / c_rate
             rows.append(r)
-            print(f"{impl:5s} {b:7d} {r['batch_mode']:5s} {r['compile_s']:9.1f} "
-                  f"{r['env_control_steps_per_s']:11,.0f} {r['env_physics_steps_per_s']:12,.0f} "
-                  f"{r['bare_physics_steps_per_s']:12,.0f} {r['env_over_c']:7.3f} "
-                  f"{r['bare_over_c']:7.3f}", flush=True)
+            print(
+                f"{impl:5s} {b:7d} {r['batch_mode']:5s} {r['compile_s']:9.1f} "
+                f"{r['env_control_steps_per_s']:11,.0f} {r['env_physics_steps_per_s']:12,.0f} "
+                f"{r['bare_physics_steps_per_s']:12,.0f} {r['env_over_c']:7.3f} "
+                f"{r['bare_over_c']:7.3f}",
+                flush=True,
+            )
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"device": device.device_kind, "threads": threads, "mujoco_c": c_rate,
-                       "config": dataclasses.asdict(EnvConfig()), "rows": rows}, f, indent=1)
+            json.dump(
+                {
+                    "device": device.device_kind,
+                    "threads": threads,
+                    "mujoco_c": c_rate,
+                    "config": dataclasses.asdict(EnvConfig()),
+                    "rows": rows,
+                },
+                f,
+                indent=1,
+            )
 
 
 if __name__ == "__main__":

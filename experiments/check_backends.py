@@ -43,8 +43,11 @@ def run(impl: str, steps: int) -> dict[str, np.ndarray]:
         def body(s, _):
             s = env_step(s)
             pa = env.info.panel_qpos_adr
-            return s, {"panel": s.data.qpos[:, pa : pa + 3], "success": s.info["success"],
-                       **s.metrics}
+            return s, {
+                "panel": s.data.qpos[:, pa : pa + 3],
+                "success": s.info["success"],
+                **s.metrics,
+            }
 
         env_step = lambda s: jax.vmap(env.step)(s, push)  # no auto-reset: watch each case
         return jax.lax.scan(body, state, None, length=steps)[1]
@@ -62,8 +65,10 @@ def main() -> None:
     results = {impl: run(impl, args.steps) for impl in impls}
     ref = results[impls[0]]
     summary = {}
-    print(f"{'case':12s} {'impl':5s} {'seated':>6s} {'depth mm':>9s} {'max F N':>8s} "
-          f"{'max pen mm':>10s} {'max |dx| mm vs ' + impls[0]:>22s}")
+    print(
+        f"{'case':12s} {'impl':5s} {'seated':>6s} {'depth mm':>9s} {'max F N':>8s} "
+        f"{'max pen mm':>10s} {'max |dx| mm vs ' + impls[0]:>22s}"
+    )
     for i, name in enumerate(CASES):
         for impl in impls:
             r = results[impl]
@@ -72,13 +77,16 @@ def main() -> None:
                 "depth_mm": float(r["env/insertion_depth"][-1, i] * 1e3),
                 "max_force_N": float(r["env/max_contact_force"][:, i].max()),
                 "max_penetration_mm": float(r["env/max_penetration"][:, i].max() * 1e3),
-                "max_panel_diff_mm": float(np.abs(r["panel"][:, i] - ref["panel"][:, i]).max()
-                                           * 1e3),
+                "max_panel_diff_mm": float(
+                    np.abs(r["panel"][:, i] - ref["panel"][:, i]).max() * 1e3
+                ),
             }
             summary[f"{name}/{impl}"] = row
-            print(f"{name:12s} {impl:5s} {row['seated']!s:>6s} {row['depth_mm']:9.2f} "
-                  f"{row['max_force_N']:8.1f} {row['max_penetration_mm']:10.3f} "
-                  f"{row['max_panel_diff_mm']:22.3f}")
+            print(
+                f"{name:12s} {impl:5s} {row['seated']!s:>6s} {row['depth_mm']:9.2f} "
+                f"{row['max_force_N']:8.1f} {row['max_penetration_mm']:10.3f} "
+                f"{row['max_panel_diff_mm']:22.3f}"
+            )
     if args.out:
         with open(args.out, "w") as f:
             json.dump(summary, f, indent=1)

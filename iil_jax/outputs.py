@@ -127,6 +127,7 @@ class RunLogger:
     def progress(self, stage: str, epoch: int, total: int, step: int, rows: list[dict]) -> None:
         """One live line per epoch: steps, success and intervention rate (mean over seeds),
         throughput and the time left."""
+
         def mean(key: str) -> float:
             vals = [r[key] for r in rows if not math.isnan(r[key])]
             return float(np.mean(vals)) if vals else math.nan  # nan: no episode ended yet
