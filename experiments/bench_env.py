@@ -31,7 +31,7 @@ from mujoco import mjx, rollout
 from iil_jax.envs import BatchEnv, EnvConfig, WindowInsertionEnv
 
 
-def _time(fn, *args, repeats: int) -> float:
+def median_time(fn, *args, repeats: int) -> float:
     """Median wall time of fn(*args) after one warm-up call (compilation excluded)."""
     jax.block_until_ready(fn(*args))
     times = []
@@ -63,7 +63,7 @@ def bench_env(impl: str, batch: int, control_steps: int, repeats: int, batch_mod
     t0 = time.perf_counter()
     jax.block_until_ready(run(state, actions))
     compile_s = time.perf_counter() - t0
-    sec = _time(run, state, actions, repeats=repeats)
+    sec = median_time(run, state, actions, repeats=repeats)
     n_ctrl = batch * control_steps
     # bare physics: same worlds, fixed torques, no controller
     m = env.step_model
@@ -79,7 +79,7 @@ def bench_env(impl: str, batch: int, control_steps: int, repeats: int, batch_mod
     bare_fn = jax.jit(
         jax.vmap(substeps) if batched == "vmap" else (lambda d: jax.lax.map(substeps, d))
     )
-    bare = _time(bare_fn, state.data, repeats=repeats)
+    bare = median_time(bare_fn, state.data, repeats=repeats)
     return {
         "impl": impl,
         "batch": batch,

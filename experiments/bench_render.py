@@ -21,21 +21,12 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
+
+# run as a script from experiments/, so the sibling benchmark is importable
+from bench_env import median_time
 
 from iil_jax.envs import BatchEnv, EnvConfig, WindowInsertionEnv, render
 from iil_jax.envs.wrappers import resolve_batch_mode
-
-
-def _time(fn, *args, repeats: int) -> float:
-    """Median wall time of fn(*args) after one warm-up call (compilation excluded)."""
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
 
 
 def _start_qpos(env: WindowInsertionEnv, batch: int) -> jax.Array:
@@ -53,7 +44,7 @@ def bench_render(env, renderer, qpos, batch_mode: str, repeats: int) -> dict:
     t0 = time.perf_counter()
     jax.block_until_ready(fn(qpos))
     compile_s = time.perf_counter() - t0
-    seconds = _time(fn, qpos, repeats=repeats)
+    seconds = median_time(fn, qpos, repeats=repeats)
     batch, ncam = qpos.shape[0], len(renderer.cameras)
     return {
         "worlds": batch,
@@ -72,7 +63,7 @@ def bench_physics(impl: str, batch: int, batch_mode: str, repeats: int) -> dict:
     state = jax.jit(benv.reset)(jax.random.key(0))
     action = jnp.zeros((batch, 7)).at[:, 0].set(0.3).at[:, 6].set(1.0)
     step = jax.jit(benv.step)
-    seconds = _time(step, state, action, repeats=repeats)
+    seconds = median_time(step, state, action, repeats=repeats)
     return {"worlds": batch, "control_step_s": seconds, "control_steps_per_s": batch / seconds}
 
 

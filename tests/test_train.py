@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -159,6 +160,19 @@ def test_two_vmapped_seeds_equal_the_seeds_run_one_by_one(tmp_path):
         assert single["eval/success_rate"] == final["eval/success_rate"]
 
 
+def run_main(config: str, overrides: list[str], tmp_path) -> Path:
+    """`python -m iil_jax.train --config CONFIG --set ...` into tmp_path; checks that it exits 0
+    and writes every run output; returns the run directory."""
+    code = train.main(
+        ["--no-compile-cache", "--config", config, "--set", *overrides, f"train.run_dir={tmp_path}"]
+    )
+    assert code == 0
+    (run_dir,) = list(tmp_path.iterdir())
+    for name in ("config.yaml", "metrics.jsonl", "metrics.csv", "curves.png", "final_eval.json"):
+        assert (run_dir / name).is_file(), name
+    return run_dir
+
+
 @pytest.mark.slow  # ~5 min per method on 2 CPU cores: each compiles its own MJX programs
 @pytest.mark.parametrize("method", list(config_lib.METHODS))
 def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method):
@@ -171,14 +185,7 @@ def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method
         sizes += ["agent.hidden_dims=[32,32]", "agent.batch_size=16"]
     else:
         sizes += [o for o in TINY if o.startswith("agent.")]
-    code = train.main(
-        ["--no-compile-cache", "--config", f"configs/{method}.yaml", "--set", *sizes,
-         f"train.run_dir={tmp_path}"]
-    )  # fmt: skip
-    assert code == 0
-    (run_dir,) = list(tmp_path.iterdir())
-    for name in ("config.yaml", "metrics.jsonl", "metrics.csv", "curves.png", "final_eval.json"):
-        assert (run_dir / name).is_file(), name
+    run_dir = run_main(f"configs/{method}.yaml", sizes, tmp_path)
     assert checkpoint.read_meta(run_dir)["config"]["train"]["method"] == method
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     stages = {r["stage"] for r in rows}

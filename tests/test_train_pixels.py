@@ -9,10 +9,11 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from iil_jax import checkpoint, train
+from iil_jax import checkpoint
 from iil_jax import config as config_lib
 from iil_jax.data import replay
 from iil_jax.envs.window_insertion import IMAGE_SHAPE
+from tests.test_train import run_main
 
 BC_STEPS, UPDATES = 4, 2
 TINY_PIXELS = [
@@ -68,14 +69,7 @@ def test_pixel_config_loads_and_its_buffer_fits_an_h100():
 def test_tiny_pixel_run_of_the_full_method_writes_every_output(tmp_path):
     """configs/qc_fql_pixels.yaml shrunk: uint8 cameras into the buffer, random crops and the
     ResNet encoders in BC and online updates, the pixel policy acting and evaluated."""
-    code = train.main(
-        ["--no-compile-cache", "--config", "configs/qc_fql_pixels.yaml", "--set", *TINY_PIXELS,
-         f"train.run_dir={tmp_path}"]
-    )  # fmt: skip
-    assert code == 0
-    (run_dir,) = list(tmp_path.iterdir())
-    for name in ("config.yaml", "metrics.jsonl", "metrics.csv", "curves.png", "final_eval.json"):
-        assert (run_dir / name).is_file(), name
+    run_dir = run_main("configs/qc_fql_pixels.yaml", TINY_PIXELS, tmp_path)
     saved = checkpoint.read_meta(run_dir)["config"]
     assert saved["env"]["obs_mode"] == "pixels" and saved["agent"]["augment_pad"] == 4
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
