@@ -9,6 +9,7 @@ named, e.g. ``env.num_envs: expected int, got 'many'`` or ``unknown key agent.al
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import types
 import typing
 from pathlib import Path
@@ -190,6 +191,8 @@ class TrainConfig:
     time_limit_min: float = 0.0  # stop Stage III (checkpoint, final eval) after this many minutes
     # of wall-clock, compilation included (0: no limit)
     run_dir: str = "runs"  # outputs go to run_dir/<method>-seed<seed>-<time>
+    tensorboard: bool = False  # also write TensorBoard event files to run_dir/tb/seed<n>/
+    # (needs tensorboardX: the `tb` extra)
 
     def validate(self) -> None:
         if self.method not in METHODS:
@@ -202,6 +205,8 @@ class TrainConfig:
                 raise ValueError(f"{key} must be >= 1, got {getattr(self, key)!r}")
         if self.time_limit_min < 0:
             raise ValueError(f"time_limit_min must be >= 0, got {self.time_limit_min!r}")
+        if self.tensorboard and importlib.util.find_spec("tensorboardX") is None:
+            raise ValueError("tensorboard=true needs tensorboardX: pip install 'iil_jax[tb]'")
         for key in (
             "bc_steps",
             "warmup_steps",

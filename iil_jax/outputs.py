@@ -1,4 +1,5 @@
-"""Run outputs: a live progress line, metrics.jsonl + metrics.csv, and PNG training curves.
+"""Run outputs: a live progress line, metrics.jsonl + metrics.csv, PNG training curves and
+(optionally) TensorBoard event files.
 
 Metric names are namespaced (`train/`, `eval/`, `critic/`, `actor/`, `installer/`, `env/`,
 `time/`); every row also carries `step` (environment steps, all worlds) and `stage`.
@@ -26,7 +27,9 @@ def _scalar(v: Any) -> float | int | str:
 class RunLogger:
     """Writes every logged row to `run_dir/metrics.jsonl`; `close()` adds the CSV and plots."""
 
-    def __init__(self, run_dir: Path, quiet: bool = False, resume: bool = False):
+    def __init__(
+        self, run_dir: Path, quiet: bool = False, resume: bool = False, tensorboard: bool = False
+    ):
         self.run_dir = Path(run_dir)
         path = self.run_dir / "metrics.jsonl"
         self.rows: list[dict[str, Any]] = []
@@ -37,6 +40,10 @@ class RunLogger:
         self._elapsed_before = 0.0  # time of the run's earlier sessions (resume)
         self._takeover_s: dict[int, float] = {}  # per seed
         self._quiet = quiet
+        # TensorBoard (optional): one event-file writer per seed, under run_dir/tb/seed<n>/
+        self._tensorboard = tensorboard
+        self._tb: dict[int, Any] = {}
+        self._purge_step: int | None = None  # a resumed run overwrites events past its checkpoint
 
     def state_dict(self) -> dict[str, Any]:
         """What a checkpoint keeps of the logger: rows written so far and running totals."""
@@ -57,6 +64,7 @@ class RunLogger:
         self._elapsed_before = state["elapsed_s"]
         self._start = time.perf_counter()
         self._takeover_s = {int(k): v for k, v in state["takeover_s"].items()}
+        self._purge_step = self.rows[-1]["step"] + 1 if self.rows else 0
 
     def _elapsed(self) -> float:
         return self._elapsed_before + time.perf_counter() - self._start
@@ -81,6 +89,8 @@ class RunLogger:
         self.rows.append(row)
         self._jsonl.write(json.dumps(row) + "\n")
         self._jsonl.flush()
+        if self._tensorboard:
+            self._write_tensorboard(row)
         if "eval/success_rate" in row:
             failures = ", ".join(
                 f"{k.split('/')[-1]} {v}"
@@ -94,6 +104,24 @@ class RunLogger:
                 + (f"  failures: {failures}" if failures else "")
             )
         return row
+
+    def _write_tensorboard(self, row: dict[str, Any]) -> None:
+        seed = row["seed"]
+        if seed not in self._tb:
+            from tensorboardX import SummaryWriter
+
+            # the suffix keeps a resumed session (possibly within the same second) from
+            # overwriting the event file of the one before
+            self._tb[seed] = SummaryWriter(
+                str(self.run_dir / "tb" / f"seed{seed}"),
+                purge_step=self._purge_step,
+                filename_suffix=f".{time.time_ns()}",
+            )
+        writer = self._tb[seed]
+        for k, v in row.items():
+            if "/" in k and isinstance(v, int | float) and math.isfinite(v):
+                writer.add_scalar(k, v, row["step"])
+        writer.flush()
 
     def log_collect(
         self,
@@ -144,6 +172,8 @@ class RunLogger:
 
     def close(self) -> None:
         self._jsonl.close()
+        for writer in self._tb.values():
+            writer.close()
         keys: list[str] = []
         for row in self.rows:
             keys += [k for k in row if k not in keys]

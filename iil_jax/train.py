@@ -367,10 +367,14 @@ def run(
     logger: RunLogger,
     seeds: tuple[int, ...] | None = None,
     resume: bool = False,
-) -> list[dict[str, Any]]:
+    walltime_s: float = 0.0,
+) -> list[dict[str, Any]] | None:
     """Runs the protocol for `cfg` (and each seed); returns each seed's final evaluation row.
 
-    With `resume`, continues from the last checkpoint in `logger.run_dir`."""
+    With `resume`, continues from the last checkpoint in `logger.run_dir`. With `walltime_s`,
+    this process checkpoints and returns None once that many seconds have passed (a scheduler's
+    job limit, unlike `train.time_limit_min`, which bounds the whole run across resumes)."""
+    t_start = time.perf_counter()
     seeds = tuple(seeds or (cfg.train.seed,))
     s = len(seeds)
     phases = make_train(cfg, s)
@@ -485,12 +489,20 @@ def run(
         if not warm and tc.eval_every and online_epoch % tc.eval_every == 0 and epoch < total:
             evaluate(agent, env_steps, "online")
         out_of_time = bool(tc.time_limit_min) and logger.elapsed_s > 60 * tc.time_limit_min
+        out_of_walltime = bool(walltime_s) and time.perf_counter() - t_start > walltime_s
         if (
             epoch == total
             or out_of_time
+            or out_of_walltime
             or (tc.checkpoint_every and epoch % tc.checkpoint_every == 0)
         ):
             save(agent, state, epoch, env_steps)
+        if out_of_walltime and not out_of_time and epoch < total:
+            logger.console(
+                f"walltime reached after epoch {epoch}: checkpointed; continue with "
+                f"--resume {logger.run_dir}"
+            )
+            return None
         if out_of_time:
             logger.console(f"time limit of {tc.time_limit_min} min reached after epoch {epoch}")
             break
@@ -529,11 +541,21 @@ def main(argv: list[str] | None = None) -> int:
         "--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint"
     )
     p.add_argument(
+        "--walltime-min",
+        type=float,
+        default=0.0,
+        metavar="MIN",
+        help="checkpoint and exit after MIN minutes of this process (a job time limit); "
+        "continue with --resume",
+    )
+    p.add_argument(
         "--no-compile-cache",
         action="store_true",
         help="do not keep compiled programs in ~/.cache/iil_jax (re-runs start faster)",
     )
     args = p.parse_args(argv)
+    if args.walltime_min < 0:
+        p.error(f"--walltime-min must be >= 0, got {args.walltime_min}")
     if not args.no_compile_cache:
         # MJX programs take tens of seconds to compile on CPU; the persistent cache makes a
         # second run with the same shapes start in seconds
@@ -566,18 +588,22 @@ def main(argv: list[str] | None = None) -> int:
         (run_dir / "config.yaml").write_text(
             yaml.safe_dump(config_lib.to_dict(cfg), sort_keys=False)
         )
-    logger = RunLogger(run_dir, resume=bool(args.resume))
+    logger = RunLogger(run_dir, resume=bool(args.resume), tensorboard=cfg.train.tensorboard)
     logger.console(
         f"run dir: {run_dir}  |  method {cfg.train.method}  |  seeds {list(seeds)}  |  "
         f"{cfg.env.num_envs} worlds on {jax.default_backend()}"
     )
     try:
-        finals = run(cfg, logger, seeds, resume=bool(args.resume))
+        finals = run(
+            cfg, logger, seeds, resume=bool(args.resume), walltime_s=60 * args.walltime_min
+        )
     except checkpoint.CheckpointError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     finally:
         logger.close()
+    if finals is None:  # stopped at --walltime-min, checkpointed
+        return 0
     summary = {"seeds": list(seeds), "per_seed": finals}
     if len(finals) > 1:
         rates = np.array([f["eval/success_rate"] for f in finals])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 from pathlib import Path
@@ -98,11 +99,11 @@ def _tiny_config(tmp_path, *extra):
     )
 
 
-@pytest.mark.slow  # ~5 min on 2 CPU cores (compiles the phases once; three runs reuse them)
+@pytest.mark.slow  # ~6 min on 2 CPU cores (compiles the phases once; six runs reuse them)
 def test_a_killed_and_resumed_run_equals_an_uninterrupted_one(tmp_path, monkeypatch):
     cfg = _tiny_config(tmp_path)  # 1 warm-up + 2 online epochs
-    whole, killed = tmp_path / "whole", tmp_path / "killed"
-    for d in (whole, killed):
+    whole, killed, paused = tmp_path / "whole", tmp_path / "killed", tmp_path / "paused"
+    for d in (whole, killed, paused):
         d.mkdir()
     logger = RunLogger(whole, quiet=True)
     final_whole = train.run(cfg, logger)
@@ -137,6 +138,21 @@ def test_a_killed_and_resumed_run_equals_an_uninterrupted_one(tmp_path, monkeypa
         jax.tree.leaves(agent_whole.params), jax.tree.leaves(agent_resumed.params), strict=True
     ):
         np.testing.assert_array_equal(a, b)
+
+    # --walltime-min: the process checkpoints after its first epoch past the limit and returns
+    # without a final evaluation; resuming it twice more finishes the same run
+    for resume in (False, True):
+        logger = RunLogger(paused, quiet=True, resume=resume)
+        assert train.run(cfg, logger, resume=resume, walltime_s=1e-9) is None
+        logger.close()
+    saved = [d.name for d in (paused / checkpoint.CHECKPOINT_DIR).iterdir()]
+    assert max(int(n) for n in saved if n.isdigit()) == 2
+    assert "final" not in {r["stage"] for r in _rows(paused)}
+    logger = RunLogger(paused, quiet=True, resume=True)
+    final_paused = train.run(cfg, logger, resume=True)
+    logger.close()
+    assert final_paused == [{**final_whole[0], "time/eval_s": final_paused[0]["time/eval_s"]}]
+    _assert_rows_equal(_rows(whole), _rows(paused))
 
 
 @pytest.mark.slow  # ~8 min on 2 CPU cores: compiles the phases single and vmapped
@@ -185,8 +201,11 @@ def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method
         sizes += ["agent.hidden_dims=[32,32]", "agent.batch_size=16"]
     else:
         sizes += [o for o in TINY if o.startswith("agent.")]
+    tensorboard = importlib.util.find_spec("tensorboardX") is not None  # the tb extra
+    sizes.append(f"train.tensorboard={str(tensorboard).lower()}")
     run_dir = run_main(f"configs/{method}.yaml", sizes, tmp_path)
     assert checkpoint.read_meta(run_dir)["config"]["train"]["method"] == method
+    assert any((run_dir / "tb" / "seed0").glob("events.out.tfevents.*")) == tensorboard
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     stages = {r["stage"] for r in rows}
     online = config_lib.METHODS[method]["online"]
