@@ -10,6 +10,7 @@ that records demonstrations (--aim human).
 Examples:
   python experiments/eval_expert.py --episodes 16                         # CPU, ~2-4 min
   python experiments/eval_expert.py --episodes 1000 --aim human --out eval_expert.json   # GPU
+  python experiments/eval_expert.py --episodes 1000 --chunk 50 --aim human   # CPU, ~1 hour
 """
 
 from __future__ import annotations
@@ -73,6 +74,13 @@ def summarise(stats: dict, control_dt: float) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=16, help="worlds, one episode each")
+    parser.add_argument(
+        "--chunk",
+        type=int,
+        default=0,
+        help="run the episodes in batches of this many worlds, one after another (CPU: a batch "
+        "steps until its slowest episode ends, so small batches waste less); 0: all at once",
+    )
     parser.add_argument("--aim", choices=("perfect", "human"), default="perfect")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
@@ -90,18 +98,35 @@ def main() -> None:
     args = parser.parse_args()
 
     scene = SceneConfig() if args.staging_gap is None else SceneConfig(staging_gap=args.staging_gap)
-    env_cfg = EnvConfig(impl=args.impl, num_envs=args.episodes, horizon=args.horizon, scene=scene)
+    chunk = min(args.chunk or args.episodes, args.episodes)
+    env_cfg = EnvConfig(impl=args.impl, num_envs=chunk, horizon=args.horizon, scene=scene)
     env = WindowInsertionEnv(env_cfg)
     overrides = HUMAN_AIM if args.aim == "human" else {}
     installer = Installer.make(env, InstallerConfig(**overrides))
-    batch_env = BatchEnv(env, args.episodes)
+    batch_env = BatchEnv(env, chunk)
     run = jax.jit(lambda key: evaluate_expert(installer, batch_env, key))
 
     t0 = time.perf_counter()
     compiled = run.lower(jax.random.key(args.seed)).compile()
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    stats = jax.block_until_ready(compiled(jax.random.key(args.seed)))
+    # one batch: the seed's key as it is; several: a key folded from it per batch
+    batches = math.ceil(args.episodes / chunk)
+    keys = (
+        [jax.random.key(args.seed)]
+        if batches == 1
+        else [jax.random.fold_in(jax.random.key(args.seed), i) for i in range(batches)]
+    )
+    parts = []
+    for i, key in enumerate(keys):
+        parts.append(jax.device_get(compiled(key)))
+        if batches > 1:
+            print(
+                f"  batch {i + 1}/{batches}: {int(parts[-1]['success'].sum())}/{chunk} seated "
+                f"({time.perf_counter() - t0:.0f} s)",
+                flush=True,
+            )
+    stats = {k: np.concatenate([p[k] for p in parts])[: args.episodes] for k in parts[0]}
     run_s = time.perf_counter() - t0
 
     result = summarise(stats, env.cfg.control_dt)
@@ -111,6 +136,7 @@ def main() -> None:
             "installer_config": dataclasses.asdict(installer.cfg),
             "seed": args.seed,
             "impl": args.impl,
+            "chunk": chunk,
             "horizon": args.horizon,
             "staging_gap": env.cfg.scene.staging_gap,
             "device": str(jax.devices()[0]),

@@ -34,6 +34,12 @@ class BatchEnv:
     def __init__(self, env: WindowInsertionEnv, num_envs: int | None = None):
         self.env = env
         self.num_envs = num_envs or env.cfg.num_envs
+        if env.cfg.impl == "warp" and self.num_envs > env.cfg.num_envs:
+            # Warp preallocates contacts for env.cfg.num_envs worlds; more would drop contacts
+            raise ValueError(
+                f"BatchEnv of {self.num_envs} worlds on an impl='warp' env built for "
+                f"num_envs={env.cfg.num_envs}: build the env with num_envs >= {self.num_envs}"
+            )
         self.batch_mode = resolve_batch_mode(env.cfg.batch_mode)
 
     def _batched(self, fn: Callable, *args):
