@@ -158,8 +158,12 @@ def _flat_shapes(tree: Any) -> dict[tuple, tuple]:
                 return str(getattr(entry, attr))
         return str(entry)
 
+    # arrays and Orbax's array metadata have a shape and a dtype; a node that merely answers
+    # `.shape` is not a leaf (MJX's Data delegates attributes to its impl part, and Warp's has
+    # a `shape` property)
     leaves = jax.tree_util.tree_flatten_with_path(
-        tree, is_leaf=lambda x: hasattr(x, "shape") and not isinstance(x, dict)
+        tree,
+        is_leaf=lambda x: hasattr(x, "shape") and hasattr(x, "dtype") and not isinstance(x, dict),
     )[0]
     return {tuple(name(e) for e in path): tuple(x.shape) for path, x in leaves}
 

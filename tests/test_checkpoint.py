@@ -7,8 +7,11 @@ import shutil
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
+from flax import struct
+from mujoco import mjx
 
 from iil_jax import checkpoint as ckpt
 
@@ -118,3 +121,42 @@ def test_a_step_directory_names_its_step(tmp_path):
     assert meta["epoch"] == 0 and int(restored["step"]) == 0
     assert ckpt.read_meta(tmp_path / "checkpoints" / "5")["epoch"] == 5
     assert ckpt.read_meta(tmp_path)["epoch"] == 5
+
+
+@struct.dataclass
+class _AnswersShape:
+    """A pytree node with a `shape` attribute that is no array (as MJX's Data under Warp)."""
+
+    x: jax.Array
+
+    @property
+    def shape(self):
+        return "not an array"
+
+
+def _assert_round_trip(tmp_path, state):
+    _save(tmp_path / "checkpoints", state)
+    _, restored, _ = ckpt.restore(tmp_path, *_abstract(state))
+    assert jax.tree.structure(restored) == jax.tree.structure(state)
+    for a, b in zip(
+        jax.tree.leaves(ckpt.to_raw(restored)), jax.tree.leaves(ckpt.to_raw(state)), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_node_with_a_shape_attribute_is_not_taken_for_a_leaf(tmp_path):
+    state = {**_state(), "node": _AnswersShape(x=jnp.arange(4.0))}
+    _assert_round_trip(tmp_path, state)
+
+
+@pytest.mark.parametrize("impl", ["jax", "warp"])
+def test_mjx_data_of_each_impl_round_trips(tmp_path, impl):
+    if impl == "warp":
+        pytest.importorskip("warp")  # the warp extra; Data is built on CPU, never stepped
+    m = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><geom type="plane" size="1 1 .1"/>'
+        '<body pos="0 0 .2"><freejoint/><geom size=".1"/></body></worldbody></mujoco>'
+    )
+    data = mjx.make_data(m, impl=impl)
+    data = data.replace(qpos=data.qpos + 0.5)
+    _assert_round_trip(tmp_path, {**_state(), "data": data})
