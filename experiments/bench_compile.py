@@ -75,12 +75,17 @@ def main() -> None:
     if args.child:
         print(json.dumps(child(args.batch, args.control_steps, args.repeats)))
         return
+    names = args.flags.split(",")
+    if unknown := [n for n in names if n not in FLAG_SETS]:
+        p.error(f"--flags: unknown {unknown}; known: {', '.join(FLAG_SETS)}")
     rows = []
-    for name in args.flags.split(","):
+    for name in names:
         env = {**os.environ, "XLA_FLAGS": FLAG_SETS[name], "JAX_PLATFORMS": "cpu"}
         cmd = [sys.executable, __file__, "--child", "--batch", str(args.batch)]
         cmd += ["--control-steps", str(args.control_steps), "--repeats", str(args.repeats)]
-        out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        if out.returncode:
+            raise SystemExit(f"flag set {name!r} failed:\n{out.stderr}")
         row = {
             "flags": name,
             "XLA_FLAGS": FLAG_SETS[name],

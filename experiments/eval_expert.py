@@ -79,7 +79,8 @@ def main() -> None:
         type=int,
         default=0,
         help="run the episodes in batches of this many worlds, one after another (CPU: a batch "
-        "steps until its slowest episode ends, so small batches waste less); 0: all at once",
+        "steps until its slowest episode ends, so small batches waste less; each batch draws "
+        "its starts from a key folded from --seed, so they differ from one batch's); 0: all",
     )
     parser.add_argument("--aim", choices=("perfect", "human"), default="perfect")
     parser.add_argument("--seed", type=int, default=0)
@@ -96,6 +97,8 @@ def main() -> None:
         "--per-world", action="store_true", help="also store every world's arrays in the JSON"
     )
     args = parser.parse_args()
+    if args.episodes < 1 or args.chunk < 0:
+        parser.error("--episodes must be >= 1 and --chunk >= 0")
 
     scene = SceneConfig() if args.staging_gap is None else SceneConfig(staging_gap=args.staging_gap)
     chunk = min(args.chunk or args.episodes, args.episodes)

@@ -9,7 +9,6 @@ named, e.g. ``env.num_envs: expected int, got 'many'`` or ``unknown key agent.al
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import types
 import typing
 from pathlib import Path
@@ -205,8 +204,6 @@ class TrainConfig:
                 raise ValueError(f"{key} must be >= 1, got {getattr(self, key)!r}")
         if self.time_limit_min < 0:
             raise ValueError(f"time_limit_min must be >= 0, got {self.time_limit_min!r}")
-        if self.tensorboard and importlib.util.find_spec("tensorboardX") is None:
-            raise ValueError("tensorboard=true needs tensorboardX: pip install 'iil_jax[tb]'")
         for key in (
             "bc_steps",
             "warmup_steps",

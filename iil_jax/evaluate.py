@@ -50,7 +50,7 @@ import numpy as np
 
 from iil_jax import checkpoint, evaluation, train
 from iil_jax import config as config_lib
-from iil_jax.envs import ACTION_DIM, BatchEnv, InitialCondition, scene
+from iil_jax.envs import ACTION_DIM, BatchEnv, InitialCondition, WindowInsertionEnv, scene
 from iil_jax.installer import predicates
 
 PIN_FIELDS = ("pos_offset", "rot_offset_deg", "friction")
@@ -213,6 +213,8 @@ def make_video_rollout(cfg: config_lib.Config, n_total: int, k: int):
     (m) and contact force (N) ``[T+1, k]``, success ``[k]``."""
     phases = train.make_train(cfg)
     env, h = phases.env, phases.horizon
+    if cfg.env.impl == "warp" and k > cfg.env.num_envs:  # Warp's contact buffer: k worlds
+        env = WindowInsertionEnv(dataclasses.replace(cfg.env, num_envs=k))
     one = BatchEnv(env, k)
 
     def rollout(agent, key, pin, mask):

@@ -13,6 +13,7 @@ With several seeds every phase is vmapped over a leading seed axis of the whole 
     python -m iil_jax.train --config configs/qc_fql.yaml --set env.num_envs=4096
     python -m iil_jax.train --seeds 0,1,2,3,4              # five seeds in one program
     python -m iil_jax.train --resume runs/qc_fql-seed0-... # continue from the last checkpoint
+    python -m iil_jax.train ... --walltime-min 50          # checkpoint and exit (a job limit)
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import importlib.util
 import json
 import math
 import sys
@@ -220,7 +222,7 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
             chunk = jnp.where(need[:, None], agent.sample_actions(state.obs, key_a), chunk)
             index = jnp.where(need, 0, index)
             action = chunk.reshape(-1, h, ACTION_DIM)[jnp.arange(n), index]
-            nxt = eval_env._batched(env.step, state, action)  # no auto-reset here
+            nxt = eval_env._batched(eval_env.env.step, state, action)  # no auto-reset
             # finished worlds are frozen where they ended (Warp's shared buffers: scratch)
             nxt = jax.tree.map(
                 lambda a, b: (
@@ -515,6 +517,9 @@ def run(
     return evaluate(agent, env_steps, "final")
 
 
+EXIT_RESUME = 3  # exit status of a run stopped by --walltime-min (continue with --resume)
+
+
 def parse_seeds(text: str | None) -> tuple[int, ...] | None:
     """'0,1,2' or '0-4' -> (0, 1, 2) / (0, 1, 2, 3, 4)."""
     if text is None:
@@ -551,14 +556,15 @@ def main(argv: list[str] | None = None) -> int:
         type=float,
         default=0.0,
         metavar="MIN",
-        help="checkpoint and exit after MIN minutes of this process (a job time limit); "
-        "continue with --resume",
+        help="checkpoint and exit with status 3 after the first epoch past MIN minutes of this "
+        "process (a job time limit); continue with --resume",
     )
     p.add_argument(
         "--no-compile-cache",
         action="store_true",
         help="do not keep compiled programs in ~/.cache/iil_jax (re-runs start faster)",
     )
+    t_start = time.perf_counter()
     args = p.parse_args(argv)
     if args.walltime_min < 0:
         p.error(f"--walltime-min must be >= 0, got {args.walltime_min}")
@@ -583,6 +589,10 @@ def main(argv: list[str] | None = None) -> int:
             seeds = parse_seeds(args.seeds) or (cfg.train.seed,)
             if len(seeds) > 1:
                 make_train(cfg, len(seeds))  # rejects what a sweep cannot run, before any output
+        if cfg.train.tensorboard and importlib.util.find_spec("tensorboardX") is None:
+            raise config_lib.ConfigError(
+                "train.tensorboard=true needs tensorboardX: pip install -e '.[tb]'"
+            )
     except (config_lib.ConfigError, checkpoint.CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -600,16 +610,21 @@ def main(argv: list[str] | None = None) -> int:
         f"{cfg.env.num_envs} worlds on {jax.default_backend()}"
     )
     try:
+        walltime_s = 60 * args.walltime_min - (time.perf_counter() - t_start)
         finals = run(
-            cfg, logger, seeds, resume=bool(args.resume), walltime_s=60 * args.walltime_min
+            cfg,
+            logger,
+            seeds,
+            resume=bool(args.resume),
+            walltime_s=max(walltime_s, 1e-9) if args.walltime_min else 0.0,
         )
     except checkpoint.CheckpointError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     finally:
         logger.close()
-    if finals is None:  # stopped at --walltime-min, checkpointed
-        return 0
+    if finals is None:  # stopped at --walltime-min, checkpointed: resume needed
+        return EXIT_RESUME
     summary = {"seeds": list(seeds), "per_seed": finals}
     if len(finals) > 1:
         rates = np.array([f["eval/success_rate"] for f in finals])

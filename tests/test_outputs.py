@@ -71,10 +71,15 @@ def test_a_resumed_tensorboard_log_purges_events_past_the_checkpoint(tmp_path):
     assert rewards == {("train/reward", 20): 5.0}
 
 
-def test_tensorboard_without_tensorboardx_is_rejected_naming_the_key(monkeypatch):
+def test_tensorboard_without_tensorboardx_is_rejected_naming_the_key(monkeypatch, capsys, tmp_path):
     find_spec = importlib.util.find_spec
     monkeypatch.setattr(
         importlib.util, "find_spec", lambda n, *a: None if n == "tensorboardX" else find_spec(n, *a)
     )
-    with pytest.raises(config_lib.ConfigError, match=r"train\.tensorboard"):
-        config_lib.load_config(train.DEFAULT_CONFIG, ["train.tensorboard=true"])
+    code = train.main(["--set", "train.tensorboard=true", f"train.run_dir={tmp_path}"])
+    assert code == 2 and "train.tensorboard" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # refused before any output
+    # a saved config with the key still loads (evaluation, export) without tensorboardX
+    assert config_lib.load_config(
+        train.DEFAULT_CONFIG, ["train.tensorboard=true"]
+    ).train.tensorboard

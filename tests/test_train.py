@@ -238,3 +238,21 @@ def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method
     assert any(k.startswith("installer/") for k in online_rows[-1])
     if config_lib.METHODS[method]["interventions"] is False:
         assert all(r["installer/intervention_rate"] == 0 for r in online_rows)
+
+
+def test_a_walltime_stop_exits_with_the_resume_status(tmp_path, monkeypatch):
+    """CLI wiring of --walltime-min (the stop itself: the slow kill-and-resume test)."""
+    seen = {}
+
+    def stopped_run(cfg, logger, seeds, resume, walltime_s):
+        seen["walltime_s"] = walltime_s
+        return None  # what run() returns when it stopped at the walltime
+
+    monkeypatch.setattr(train, "run", stopped_run)
+    argv = ["--no-compile-cache", "--walltime-min", "2", "--set", f"train.run_dir={tmp_path}"]
+    assert train.main(argv) == train.EXIT_RESUME
+    assert 100 < seen["walltime_s"] <= 120  # counted from the process start
+    (run_dir,) = tmp_path.iterdir()
+    assert not (run_dir / "final_eval.json").exists()
+    with pytest.raises(SystemExit):  # argparse's error for a negative limit
+        train.main(["--walltime-min", "-1"])
