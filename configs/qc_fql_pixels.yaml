@@ -7,9 +7,9 @@
 #   online buffer  200,000 x ~96 KiB             ~19.7 GB
 #   final frames   24 per world x 256 worlds     ~0.6 GB  (replay.init: rows // 32 for images)
 #   demos          20 worlds x 600 steps          ~1.2 GB
-# ~21.5 GB, and ~42 GB at peak while collecting, since the collection program writes a new
-# buffer while the old one is still live (it is not donated). That fits an 80 GB H100 with room
-# for the encoders' activations; 200,000 is also HIL-SERL's buffer size.
+# ~21.5 GB. The collection program updates the buffer in place (it is donated), so the peak
+# should stay near that (not yet measured on a GPU), leaving an 80 GB H100 room for the encoders'
+# activations; 200,000 is also HIL-SERL's buffer size.
 train:
   method: qc_fql
   num_demos: 20
