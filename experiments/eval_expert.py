@@ -25,19 +25,10 @@ import jax
 import numpy as np
 
 from iil_jax.envs import BatchEnv, EnvConfig, SceneConfig, WindowInsertionEnv
+from iil_jax.evaluation import wilson_interval
 from iil_jax.installer.expert import Installer
 from iil_jax.installer.predicates import HUMAN_AIM, InstallerConfig
 from iil_jax.installer.rollouts import evaluate_expert
-
-
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a binomial rate."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def summarise(stats: dict, control_dt: float) -> dict:
@@ -47,7 +38,7 @@ def summarise(stats: dict, control_dt: float) -> dict:
     ok = s["success"]
     steps_ok = s["steps"][ok]
     k = int(ok.sum())
-    lo, hi = wilson(k, n)
+    lo, hi = wilson_interval(k, n)
     pivots = int(s["pivots_left"].sum() + s["pivots_right"].sum())
     return {
         "episodes": n,
