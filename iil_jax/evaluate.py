@@ -50,7 +50,7 @@ import numpy as np
 
 from iil_jax import checkpoint, evaluation, train
 from iil_jax import config as config_lib
-from iil_jax.envs import ACTION_DIM, BatchEnv, InitialCondition, WindowInsertionEnv, scene
+from iil_jax.envs import ACTION_DIM, BatchEnv, InitialCondition, scene
 from iil_jax.installer import predicates
 
 PIN_FIELDS = ("pos_offset", "rot_offset_deg", "friction")
@@ -212,10 +212,8 @@ def make_video_rollout(cfg: config_lib.Config, n_total: int, k: int):
     steps: qpos ``[T+1, k, nq]``, alive ``[T+1, k]`` (the frame belongs to the episode), depth
     (m) and contact force (N) ``[T+1, k]``, success ``[k]``."""
     phases = train.make_train(cfg)
-    env, h = phases.env, phases.horizon
-    if cfg.env.impl == "warp" and k > cfg.env.num_envs:  # Warp's contact buffer: k worlds
-        env = WindowInsertionEnv(dataclasses.replace(cfg.env, num_envs=k))
-    one = BatchEnv(env, k)
+    one = BatchEnv.sized(phases.env, k)
+    env, h = one.env, phases.horizon
 
     def rollout(agent, key, pin, mask):
         key_reset, key_act = jax.random.split(key)

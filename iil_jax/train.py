@@ -188,13 +188,7 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
         agent, infos = jax.lax.scan(body, agent, jax.random.split(key, n))
         return agent, jax.tree.map(jnp.mean, infos)
 
-    eval_base = env
-    if cfg.env.impl == "warp" and cfg.train.eval_episodes > b:
-        # Warp sizes its contact buffer for env.num_envs worlds; more episodes need their own env
-        eval_base = WindowInsertionEnv(
-            dataclasses.replace(cfg.env, num_envs=cfg.train.eval_episodes)
-        )
-    eval_env = BatchEnv(eval_base, cfg.train.eval_episodes)
+    eval_env = BatchEnv.sized(env, cfg.train.eval_episodes)
 
     def evaluate(agent, key: jax.Array, init: InitialCondition | None = None):
         """Held-out episodes, one per world, no auto-reset; the agent alone (no installer).

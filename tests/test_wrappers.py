@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from iil_jax.envs import InitialCondition
+from iil_jax.envs import BatchEnv, EnvConfig, InitialCondition, WindowInsertionEnv
 from iil_jax.envs.wrappers import resolve_batch_mode
 
 
@@ -92,3 +92,15 @@ def test_diverged_world_is_reset_and_counted(batch_env, jit_batch):
     assert np.asarray(out.info["truncated"]).tolist() == [1.0, 0.0]
     assert int(out.info["step"][0]) == 0 and int(out.info["step"][1]) == 1
     chex.assert_tree_all_finite((out.obs, out.data.qpos, out.data.qvel, out.reward))
+
+
+def test_sized_batches_get_a_warp_contact_buffer_that_holds_them():
+    pytest.importorskip("warp")  # the warp extra; the env is built on CPU, never stepped
+    env = WindowInsertionEnv(EnvConfig(impl="warp", num_envs=2))
+    with pytest.raises(ValueError, match="num_envs >= 5"):
+        BatchEnv(env, 5)  # contacts for 2 worlds would be shared by 5
+    big = BatchEnv.sized(env, 5)
+    assert big.num_envs == 5 and big.env.cfg.num_envs == 5 and big.env is not env
+    assert BatchEnv.sized(env, 2).env is env  # no copy when the buffer suffices
+    jax_env = WindowInsertionEnv(EnvConfig(num_envs=2))
+    assert BatchEnv.sized(jax_env, 5).env is jax_env  # the JAX impl has no shared buffer

@@ -13,6 +13,7 @@ MJX stepping is pathologically slow (one world at a time, each scanning its own 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import jax
@@ -41,6 +42,14 @@ class BatchEnv:
                 f"num_envs={env.cfg.num_envs}: build the env with num_envs >= {self.num_envs}"
             )
         self.batch_mode = resolve_batch_mode(env.cfg.batch_mode)
+
+    @classmethod
+    def sized(cls, env: WindowInsertionEnv, num_envs: int) -> BatchEnv:
+        """`num_envs` worlds of `env`; under Warp over a copy of `env` whose contact buffer
+        holds them all (use `.env` of the result to step it)."""
+        if env.cfg.impl == "warp" and num_envs > env.cfg.num_envs:
+            env = WindowInsertionEnv(dataclasses.replace(env.cfg, num_envs=num_envs))
+        return cls(env, num_envs)
 
     def _batched(self, fn: Callable, *args):
         if self.batch_mode == "vmap":
