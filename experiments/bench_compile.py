@@ -19,11 +19,13 @@ import subprocess
 import sys
 import time
 
+# iil_jax turns XLA:CPU's fusion emitters off unless XLA_FLAGS chooses (iil_jax/__init__.py), so
+# each set names that flag explicitly; "fusion_emitters" is XLA's own default
 FLAG_SETS = {
-    "default": "",
-    "O0": "--xla_backend_optimization_level=0",
-    "no_expensive_llvm": "--xla_llvm_disable_expensive_passes=true",
-    "O0+no_expensive_llvm": "--xla_backend_optimization_level=0 "
+    "default": "--xla_cpu_use_fusion_emitters=false",
+    "fusion_emitters": "--xla_cpu_use_fusion_emitters=true",
+    "O0": "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0",
+    "no_expensive_llvm": "--xla_cpu_use_fusion_emitters=false "
     "--xla_llvm_disable_expensive_passes=true",
 }
 
