@@ -15,12 +15,14 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 # run as a script from experiments/, so the sibling benchmark is importable
 from bench_env import median_time
@@ -39,12 +41,18 @@ def bench_render(env, renderer, qpos, batch_mode: str, repeats: int) -> dict:
     def one(q):
         return render.render_rgb(renderer, render.pose_data(env.smooth_model, env._template, q))
 
-    batched = jax.vmap(one) if batch_mode == "vmap" else (lambda q: jax.lax.map(one, q))
-    fn = jax.jit(batched)
+    def poses(q):
+        return render.pose_data(env.smooth_model, env._template, q).geom_xpos
+
+    def batched(f):
+        return jax.jit(jax.vmap(f) if batch_mode == "vmap" else (lambda q: jax.lax.map(f, q)))
+
+    fn = batched(one)
     t0 = time.perf_counter()
     jax.block_until_ready(fn(qpos))
     compile_s = time.perf_counter() - t0
     seconds = median_time(fn, qpos, repeats=repeats)
+    kinematics_s = median_time(batched(poses), qpos, repeats=repeats)
     batch, ncam = qpos.shape[0], len(renderer.cameras)
     return {
         "worlds": batch,
@@ -54,6 +62,81 @@ def bench_render(env, renderer, qpos, batch_mode: str, repeats: int) -> dict:
         "worlds_per_s": batch / seconds,
         "frames_per_s": batch * ncam / seconds,
         "compile_s": compile_s,
+        "kinematics_s": kinematics_s,  # of seconds_per_call: recomputing poses from qpos
+    }
+
+
+def bench_warp_renderer(env, renderer, qpos, repeats: int) -> dict:
+    """MJX's Warp batch renderer (NVIDIA GPU only) on the same poses: its time per call (BVH
+    refit + both cameras, RGB, depth and segmentation) and how often its per-pixel geom id
+    equals the ray caster's, to judge whether it could replace it on a GPU."""
+    from mujoco import mjx
+
+    batch = qpos.shape[0]
+    wenv = WindowInsertionEnv(dataclasses.replace(env.cfg, impl="warp", num_envs=batch))
+    mx = wenv.step_model
+    data = jax.jit(jax.vmap(lambda q: mjx.forward(mx, wenv._step_template.replace(qpos=q))))(qpos)
+    rc = mjx.create_render_context(
+        mjm=env.mj_model,
+        nworld=batch,
+        cam_res=(renderer.width, renderer.height),
+        render_rgb=True,
+        render_depth=True,
+        render_seg=True,
+        use_textures=True,
+        use_shadows=False,
+        enabled_geom_groups=[0, 1, 2],
+        cam_active=list(renderer.cameras),
+    )
+    ctx = rc.pytree()
+
+    @jax.jit
+    def fn(d):
+        d = mjx.refit_bvh(mx, d, ctx)
+        rgb, depth, seg, _ = mjx.render_with_segmentation(mx, d, ctx)
+        return rgb, depth, seg
+
+    t0 = time.perf_counter()
+    rgb, depth, seg = jax.block_until_ready(fn(data))
+    compile_s = time.perf_counter() - t0
+    seconds = median_time(fn, data, repeats=repeats)
+    ours = jax.jit(
+        jax.vmap(
+            lambda q: {
+                c: render.render(renderer, render.pose_data(env.smooth_model, env._template, q), c)
+                for c in renderer.cameras
+            }
+        )
+    )(qpos)
+    agree = {}
+    for k, name in enumerate(renderer.cameras):  # outputs are indexed in cam_active's order
+        ids = np.asarray(mjx.get_segmentation(ctx, k, seg))  # (B, H, W)
+        frame = ours[name]
+        # depth along the view ray (or along the optical axis; both are reported), ours > 0
+        warp_depth = np.asarray(mjx.get_depth(ctx, k, depth, 100.0))[..., 0] * 100.0
+        dist = np.asarray(frame.dist)
+        axial = dist * (-renderer.ray_dirs_cam[k, :, 2]).reshape(renderer.height, renderer.width)
+        hit = (dist > 0) & (ids == np.asarray(frame.opaque_id))
+        agree[name] = {
+            "geom_id_equal": float(np.mean(ids == np.asarray(frame.geom_id))),
+            "opaque_id_equal": float(np.mean(ids == np.asarray(frame.opaque_id))),
+            "depth_median_abs_diff_ray": float(np.median(np.abs(warp_depth - dist)[hit])),
+            "depth_median_abs_diff_axial": float(np.median(np.abs(warp_depth - axial)[hit])),
+            "rgb_mean_abs_diff": float(
+                np.mean(
+                    np.abs(
+                        np.asarray(mjx.get_rgb(ctx, k, rgb)) * 255.0
+                        - np.asarray(frame.rgb, np.float32)
+                    )
+                )
+            ),
+        }
+    return {
+        "worlds": batch,
+        "seconds_per_call": seconds,
+        "frames_per_s": batch * len(renderer.cameras) / seconds,
+        "compile_s": compile_s,
+        "agreement_with_ray_caster": agree,
     }
 
 
@@ -76,6 +159,10 @@ def main() -> None:
     p.add_argument("--size", type=int, default=128, help="image height = width (pixels)")
     p.add_argument("--groups", default="0,1,2", help="rendered geom groups (2 = the arm)")
     p.add_argument("--physics", action="store_true", help="also time one BatchEnv control step")
+    p.add_argument(
+        "--warp-renderer", action="store_true", help="also time MJX's Warp renderer (GPU only)"
+    )
+    p.add_argument("--out", default="", help="also write the summary JSON here")
     args = p.parse_args()
 
     env = WindowInsertionEnv(EnvConfig(impl=args.impl))
@@ -86,11 +173,17 @@ def main() -> None:
     batch_mode = resolve_batch_mode(args.batch_mode)
     results = []
     for batch in (int(b) for b in args.batch.split(",")):
-        row = bench_render(env, renderer, _start_qpos(env, batch), batch_mode, args.repeats)
+        qpos = _start_qpos(env, batch)
+        row = bench_render(env, renderer, qpos, batch_mode, args.repeats)
         if args.physics:
             phys = bench_physics(args.impl, batch, resolve_batch_mode("auto"), args.repeats)
             row["physics"] = phys
             row["render_over_physics"] = row["seconds_per_call"] / phys["control_step_s"]
+        if args.warp_renderer:
+            try:
+                row["warp_renderer"] = bench_warp_renderer(env, renderer, qpos, args.repeats)
+            except Exception as e:  # a failed probe is a result: reported, not raised
+                row["warp_renderer"] = {"error": f"{type(e).__name__}: {e}"}
         print(json.dumps(row), flush=True)
         results.append(row)
     summary = {
@@ -104,6 +197,9 @@ def main() -> None:
         "results": results,
     }
     print(json.dumps(summary, indent=1))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(summary, f, indent=1)
 
 
 if __name__ == "__main__":

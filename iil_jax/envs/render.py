@@ -268,14 +268,27 @@ _INTERSECT = {
 }
 
 
+def _min_hit(t, ids):
+    """(t, geom) of the nearest hit over axis 0 of (n, R) arrays, ties to the lower geom id.
+
+    One variadic reduction, so the producer of `t` is fused into it and read once."""
+
+    def pick(a, b):
+        take_a = (a[0] < b[0]) | ((a[0] == b[0]) & (a[1] < b[1]))
+        return jnp.where(take_a, a[0], b[0]), jnp.where(take_a, a[1], b[1])
+
+    init = (jnp.array(_NO_HIT, t.dtype), jnp.array(np.iinfo(np.int32).max, jnp.int32))
+    t_min, g_min = jax.lax.reduce((t, ids), init, pick, (0,))
+    return t_min, jnp.where(jnp.isfinite(t_min), g_min, -1)
+
+
 def _nearest(r: Renderer, data: mjx.Data, origin, dirs):
     """Nearest opaque and nearest translucent hit of each ray: (t, geom) pairs, (R,) each, with
-    t = inf and geom = -1 where there is none. One intersection pass serves both."""
+    t = inf and geom = -1 where there is none. One intersection pass serves both, and each kind
+    takes one (t, geom) reduction over all its geoms: 10% faster on an H100 at 4,096 worlds than a
+    min and an argmin per geom type, the same on CPU (experiments/RESULTS.md)."""
     nray = dirs.shape[0]
-    best = {
-        False: (jnp.full(nray, _NO_HIT), jnp.full(nray, -1, jnp.int32)),
-        True: (jnp.full(nray, _NO_HIT), jnp.full(nray, -1, jnp.int32)),
-    }
+    parts = {False: ([], []), True: ([], [])}
     for gc in r.classes:  # a few geom types: a static loop, each vectorised over geoms x rays
         mat = data.geom_xmat[gc.ids]  # (n, 3, 3), local -> world
         o_local = jnp.einsum("nkj,nk->nj", mat, origin[None] - data.geom_xpos[gc.ids])
@@ -286,16 +299,20 @@ def _nearest(r: Renderer, data: mjx.Data, origin, dirs):
         t = _INTERSECT[gc.geom_type](o, d_local, size)  # (n, R)
         for glass in (False, True):
             cols = np.flatnonzero(gc.translucent == glass)
-            if cols.size == 0:
-                continue
-            t_sel = t[cols]
-            k = jnp.argmin(t_sel, axis=0)
-            t_min = jnp.min(t_sel, axis=0)
-            t_best, g_best = best[glass]
-            closer = t_min < t_best
-            ids = jnp.asarray(gc.ids[cols], jnp.int32)
-            best[glass] = (jnp.where(closer, t_min, t_best), jnp.where(closer, ids[k], g_best))
-    return best[False], best[True]
+            if cols.size:
+                parts[glass][0].append(t[cols])
+                parts[glass][1].append(gc.ids[cols])
+    out = []
+    for glass in (False, True):
+        ts, ids = parts[glass]
+        if not ts:
+            out.append((jnp.full(nray, _NO_HIT), jnp.full(nray, -1, jnp.int32)))
+            continue
+        t = jnp.concatenate(ts)  # (n, R)
+        # a broadcast, not an (n, R) constant: XLA fuses it into the reduction
+        ids = jnp.broadcast_to(jnp.asarray(np.concatenate(ids), jnp.int32)[:, None], t.shape)
+        out.append(_min_hit(t, ids))
+    return out[0], out[1]
 
 
 def _normal(r: Renderer, data: mjx.Data, origin, dirs, t, geom):
