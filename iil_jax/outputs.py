@@ -200,7 +200,10 @@ class RunLogger:
             return np.array(pts).T if pts else np.zeros((2, 0))
 
         fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
-        for key, label in (("eval/success_rate", "held-out"), ("train/success_rate", "training")):
+        for key, label in (
+            ("eval/success_rate", "held-out"),
+            ("train/success_rate", "training (with takeovers)"),
+        ):
             x, y = series(key)
             axes[0].plot(x, y, marker="o" if key.startswith("eval") else None, label=label)
         axes[0].set(title="success rate", xlabel="environment steps", ylim=(-0.02, 1.02))

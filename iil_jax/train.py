@@ -364,6 +364,19 @@ def epochs_of(cfg: config_lib.Config) -> tuple[int, int]:
     return warm, math.ceil(tc.online_steps / (b * tc.steps_per_epoch))
 
 
+def device_memory() -> dict[str, float]:
+    """Peak and current memory of the first accelerator (GiB); empty where the backend keeps no
+    statistics (CPU)."""
+    stats = jax.devices()[0].memory_stats() or {}
+    gib = 1024.0**3
+    out = {}
+    if "peak_bytes_in_use" in stats:
+        out["system/device_peak_gib"] = stats["peak_bytes_in_use"] / gib
+    if "bytes_in_use" in stats:
+        out["system/device_in_use_gib"] = stats["bytes_in_use"] / gib
+    return out
+
+
 def run(
     cfg: config_lib.Config,
     logger: RunLogger,
@@ -476,6 +489,7 @@ def run(
             extra = dict(_seed_slice(info, i, s))
             extra["train/gradient_steps"] = int(np.asarray(_seed_slice(agent.step, i, s)))
             extra["time/env_steps_per_s"] = rate
+            extra.update(device_memory())
             rows.append(
                 logger.log_collect(
                     env_steps,
