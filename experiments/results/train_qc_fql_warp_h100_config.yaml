@@ -97,7 +97,7 @@ train:
   checkpoint_every: 100
   checkpoint_buffer: true
   time_limit_min: 30.0
-  run_dir: /tmp/runs
+  run_dir: runs
   tensorboard: false
 agent:
   horizon: 10
