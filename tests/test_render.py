@@ -82,6 +82,24 @@ def _mj_ray(m, d, origin, dirs):
     return np.array(dist), np.array(geom)
 
 
+def test_nearest_hit_reduction_matches_numpy_with_ties():
+    """render._min_hit against argmin: the nearest t per ray, ties to the lower geom id (argmin
+    order, for ids given ascending), -1 where nothing is hit."""
+    rng = np.random.default_rng(0)
+    t = rng.choice(np.array([0.5, 1.0, 2.0, np.inf], np.float32), size=(9, 257))
+    t[:, 0] = np.inf  # a ray that hits nothing
+    t[[2, 5], 1] = 0.25  # a tie between two geoms
+    ids = np.array([3, 4, 7, 8, 9, 11, 12, 15, 16], np.int32)
+    t_min, g_min = jax.jit(render._min_hit)(
+        jnp.asarray(t), jnp.broadcast_to(jnp.asarray(ids)[:, None], t.shape)
+    )
+    k = np.argmin(t, axis=0)
+    expect = np.where(np.isfinite(t.min(0)), ids[k], -1)
+    np.testing.assert_array_equal(np.asarray(t_min), t.min(0))
+    np.testing.assert_array_equal(np.asarray(g_min), expect)
+    assert int(g_min[1]) == 7 and int(g_min[0]) == -1
+
+
 def test_depth_and_geom_id_match_mj_ray(world):
     """Sampled pixels of both cameras at two poses: same geom as mj_ray, distance within 0.05 mm."""
     m, info, r, frames = world
