@@ -476,6 +476,9 @@ def run(
             agent, state.online, state.collector, key_c, tc.steps_per_epoch, share_on
         )
         state = state.replace(online=online, collector=collector)
+        # a sync per epoch (one dispatch latency, against seconds of work) splits its time
+        jax.block_until_ready(state.online)
+        t_collect = time.perf_counter() - t0
         info = {}
         if not warm:  # Stage II takes no gradient step
             agent, info = phases.update(
@@ -484,11 +487,14 @@ def run(
         env_steps += b * tc.steps_per_epoch
         out, info = jax.device_get((out, info))
         rate = b * tc.steps_per_epoch / (time.perf_counter() - t0)
+        t_update = time.perf_counter() - t0 - t_collect
         rows = []
         for i, seed in enumerate(seeds):
             extra = dict(_seed_slice(info, i, s))
             extra["train/gradient_steps"] = int(np.asarray(_seed_slice(agent.step, i, s)))
             extra["time/env_steps_per_s"] = rate
+            extra["time/collect_s"] = t_collect  # compilation included on the first epochs
+            extra["time/update_s"] = t_update
             extra.update(device_memory())
             rows.append(
                 logger.log_collect(
