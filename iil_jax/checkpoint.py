@@ -24,6 +24,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from mujoco import mjx
 
 FORMAT_VERSION = 1
 CHECKPOINT_DIR = "checkpoints"
@@ -160,11 +161,13 @@ def _flat_shapes(tree: Any) -> dict[tuple, tuple]:
 
     # arrays and Orbax's array metadata have a shape and a dtype; a node that merely answers
     # `.shape` is not a leaf (MJX's Data delegates attributes to its impl part, and Warp's has
-    # a `shape` property)
-    leaves = jax.tree_util.tree_flatten_with_path(
-        tree,
-        is_leaf=lambda x: hasattr(x, "shape") and hasattr(x, "dtype") and not isinstance(x, dict),
-    )[0]
+    # a `shape` property, deprecated on Data: so Data is ruled out before it is asked)
+    def is_leaf(x) -> bool:
+        if isinstance(x, (dict, mjx.Data)):
+            return False
+        return hasattr(x, "shape") and hasattr(x, "dtype")
+
+    leaves = jax.tree_util.tree_flatten_with_path(tree, is_leaf=is_leaf)[0]
     return {tuple(name(e) for e in path): tuple(x.shape) for path, x in leaves}
 
 
