@@ -13,6 +13,6 @@ _FLAG = "--xla_cpu_use_fusion_emitters"
 try:
     _jaxlib = tuple(int(p) for p in _metadata.version("jaxlib").split(".")[:2])
 except (_metadata.PackageNotFoundError, ValueError):
-    _jaxlib = (0, 0)
-if _jaxlib[:1] == (0,) and _jaxlib < (0, 11) and _FLAG not in _os.environ.get("XLA_FLAGS", ""):
+    _jaxlib = (0, 0)  # unknown: leave XLA_FLAGS alone
+if (0, 10) <= _jaxlib < (0, 11) and _FLAG not in _os.environ.get("XLA_FLAGS", ""):
     _os.environ["XLA_FLAGS"] = f"{_os.environ.get('XLA_FLAGS', '')} {_FLAG}=false".strip()

@@ -487,7 +487,8 @@ def run(
         env_steps += b * tc.steps_per_epoch
         out, info = jax.device_get((out, info))
         rate = b * tc.steps_per_epoch / (time.perf_counter() - t0)
-        t_update = time.perf_counter() - t0 - t_collect
+        t_update = time.perf_counter() - t0 - t_collect  # with the metrics' transfer
+        memory = device_memory()
         rows = []
         for i, seed in enumerate(seeds):
             extra = dict(_seed_slice(info, i, s))
@@ -495,7 +496,7 @@ def run(
             extra["time/env_steps_per_s"] = rate
             extra["time/collect_s"] = t_collect  # compilation included on the first epochs
             extra["time/update_s"] = t_update
-            extra.update(device_memory())
+            extra.update(memory)
             rows.append(
                 logger.log_collect(
                     env_steps,

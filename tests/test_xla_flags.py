@@ -12,6 +12,7 @@ import pytest
 
 FLAG = "--xla_cpu_use_fusion_emitters"
 JAXLIB = tuple(int(p) for p in metadata.version("jaxlib").split(".")[:2])
+HAS_FLAG = (0, 10) <= JAXLIB < (0, 11)  # the versions iil_jax sets it on
 
 
 def _xla_flags_after_import(preset: str | None) -> str:
@@ -24,7 +25,7 @@ def _xla_flags_after_import(preset: str | None) -> str:
     return out.stdout.strip()
 
 
-@pytest.mark.skipif(JAXLIB >= (0, 11), reason="jaxlib 0.11 has no such flag: nothing is set")
+@pytest.mark.skipif(not HAS_FLAG, reason="only jaxlib 0.10 is known to have the flag")
 def test_import_turns_the_emitters_off_and_keeps_other_flags():
     assert _xla_flags_after_import(None) == f"{FLAG}=false"
     flags = _xla_flags_after_import("--xla_cpu_enable_fast_math=false")
@@ -35,7 +36,7 @@ def test_a_users_choice_is_left_alone():
     assert _xla_flags_after_import(f"{FLAG}=true") == f"{FLAG}=true"
 
 
-@pytest.mark.skipif(JAXLIB >= (0, 11), reason="jaxlib 0.11 has no such flag")
+@pytest.mark.skipif(not HAS_FLAG, reason="only jaxlib 0.10 is known to have the flag")
 def test_the_test_process_has_it():
     """conftest imports iil_jax before jax starts a backend, so the tests run with the flag
     (the speed it buys is measured by experiments/bench_compile.py, not asserted here)."""
