@@ -1,4 +1,4 @@
-"""Learner throughput: gradient updates per second for QC-FQL and SAC on state observations.
+"""Learner throughput: gradient updates per second for QC-FQL and SAC, on state or pixels.
 
 Each measurement runs ``--iters`` updates inside one jitted ``lax.scan`` (the way the trainer
 calls the learner), after a warm-up call that compiles and runs once, and times ``--repeats``
@@ -8,15 +8,22 @@ further calls with ``block_until_ready``. Two modes:
 * ``replay``: a fresh ``sample_chunks`` draw from an on-device buffer every step (update plus
   chunk sampling, as in training).
 
+With ``--pixels N`` the observation is the pixel mode's (two uint8 NxN cameras and the 18-D
+proprio) through the paper-sized ResNet-10 encoder with random crops, and ``--encoder-dtype``
+compares the backbone's compute dtypes (float32, bfloat16) in one process.
+
 Usage::
 
     python experiments/bench_learner.py                       # defaults: batch 256, obs dim 40
     python experiments/bench_learner.py --batch 1024 --iters 500 --agents qc_fql
+    python experiments/bench_learner.py --pixels 128 --agents qc_fql --modes replay \
+        --encoder-dtype float32,bfloat16 --iters 20 --capacity 20000
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import time
 from collections.abc import Callable
@@ -26,6 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from iil_jax.agents import QCFQLAgent, QCFQLConfig, SACAgent, SACConfig
+from iil_jax.agents.networks import EncoderConfig
 from iil_jax.data import replay
 
 
@@ -41,8 +49,27 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--horizon", type=int, default=10, help="QC-FQL chunk length h")
     parser.add_argument("--num-envs", type=int, default=16, help="lockstep envs in the buffer")
     parser.add_argument("--capacity", type=int, default=100_000, help="buffer transitions")
+    parser.add_argument("--pixels", type=int, default=0, help="camera side N (0: state obs)")
+    parser.add_argument(
+        "--encoder-dtype", default="float32", help="pixels: comma list of backbone dtypes"
+    )
+    parser.add_argument("--augment-pad", type=int, default=4, help="pixels: random-crop pad")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=None, help="write results as JSON here")
     return parser.parse_args()
+
+
+def random_obs(key: jax.Array, shape: tuple[int, ...], args: argparse.Namespace) -> dict:
+    """State (``[*shape, obs_dim]``) or pixel observations (two uint8 cameras and proprio)."""
+    if not args.pixels:
+        return {"state": jax.random.normal(key, (*shape, args.obs_dim))}
+    key_w, key_s, key_p = jax.random.split(key, 3)
+    image = (*shape, args.pixels, args.pixels, 3)
+    return {
+        "wrist": jax.random.randint(key_w, image, 0, 256).astype(jnp.uint8),
+        "side": jax.random.randint(key_s, image, 0, 256).astype(jnp.uint8),
+        "proprio": jax.random.normal(key_p, (*shape, 18)),
+    }
 
 
 def random_buffer(key: jax.Array, args: argparse.Namespace) -> replay.ReplayBuffer:
@@ -50,7 +77,7 @@ def random_buffer(key: jax.Array, args: argparse.Namespace) -> replay.ReplayBuff
     rows = args.capacity // args.num_envs
     key_obs, key_act, key_rew, key_end, key_kind = jax.random.split(key, 5)
     shape = (rows, args.num_envs)
-    obs = {"state": jax.random.normal(key_obs, (*shape, args.obs_dim))}
+    obs = random_obs(key_obs, shape, args)
     ends = jax.random.uniform(key_end, shape) < 0.01
     success = jax.random.uniform(key_kind, shape) < 0.5  # half the ends are time-outs
     history = {
@@ -66,13 +93,18 @@ def random_buffer(key: jax.Array, args: argparse.Namespace) -> replay.ReplayBuff
     return jax.jit(replay.insert_sequence)(buffer, history)
 
 
-def make_agent(name: str, key: jax.Array, example_obs: Any, args: argparse.Namespace):
+def make_agent(name: str, key: jax.Array, example_obs: Any, args: argparse.Namespace, dtype: str):
     """Agent with the default (paper-sized) networks and its chunk length."""
+    common = {
+        "batch_size": args.batch,
+        "encoder": EncoderConfig(dtype=dtype),
+        "augment_pad": args.augment_pad,
+    }
     if name == "qc_fql":
-        config = QCFQLConfig(horizon=args.horizon, batch_size=args.batch)
+        config = QCFQLConfig(horizon=args.horizon, **common)
         return QCFQLAgent.create(key, example_obs, args.act_dim, config), args.horizon
     if name == "sac":
-        return SACAgent.create(key, example_obs, args.act_dim, SACConfig(batch_size=args.batch)), 1
+        return SACAgent.create(key, example_obs, args.act_dim, SACConfig(**common)), 1
     raise ValueError(f"unknown agent {name!r}; valid: qc_fql, sac")
 
 
@@ -122,31 +154,45 @@ def main() -> None:
     args = parse_args()
     device = jax.devices()[0]
     print(f"device: {device.platform} {device.device_kind} | jax {jax.__version__}")
+    obs_desc = f"pixels 2x{args.pixels}x{args.pixels}" if args.pixels else f"obs {args.obs_dim}"
     print(
-        f"batch {args.batch} | obs dim {args.obs_dim} | act dim {args.act_dim} | "
+        f"batch {args.batch} | {obs_desc} | act dim {args.act_dim} | "
         f"{args.iters} updates per scan | {args.repeats} timed repeats"
     )
+    dtypes = args.encoder_dtype.split(",") if args.pixels else ["float32"]
     key_buffer, key_agent, key_run = jax.random.split(jax.random.key(args.seed), 3)
     buffer = random_buffer(key_buffer, args)
-    example_obs = {"state": jnp.zeros((1, args.obs_dim))}
+    example_obs = jax.tree.map(lambda x: x[:1], random_obs(key_buffer, (1,), args))
     header = (
-        f"{'agent':<8} {'h':>3} {'mode':<8} {'updates/s':>10} {'ms/update':>10} {'warmup s':>9}"
+        f"{'agent':<8} {'h':>3} {'mode':<8} {'dtype':<9} {'updates/s':>10} {'ms/update':>10} "
+        f"{'warmup s':>9}"
     )
     print(header)
     print("-" * len(header))
+    rows = []
     for name in args.agents.split(","):
         for mode in args.modes.split(","):
             if mode not in ("learner", "replay"):
                 raise ValueError(f"unknown mode {mode!r}; valid: learner, replay")
-            agent, horizon = make_agent(name, key_agent, example_obs, args)
-            run = build_run(mode, horizon, args)
-            warmup, times = time_calls(run, agent, buffer, key_run, args.repeats)
-            per_call = statistics.median(times)
-            rate = args.iters / per_call
-            print(
-                f"{name:<8} {horizon:>3} {mode:<8} {rate:>10.1f} "
-                f"{1e3 * per_call / args.iters:>10.2f} {warmup:>9.1f}"
-            )
+            for dtype in dtypes:
+                agent, horizon = make_agent(name, key_agent, example_obs, args, dtype)
+                run = build_run(mode, horizon, args)
+                warmup, times = time_calls(run, agent, buffer, key_run, args.repeats)
+                per_call = statistics.median(times)
+                rate = args.iters / per_call
+                print(
+                    f"{name:<8} {horizon:>3} {mode:<8} {dtype:<9} {rate:>10.1f} "
+                    f"{1e3 * per_call / args.iters:>10.2f} {warmup:>9.1f}"
+                )
+                rows.append(
+                    {"agent": name, "horizon": horizon, "mode": mode, "encoder_dtype": dtype,
+                     "updates_per_s": rate, "ms_per_update": 1e3 * per_call / args.iters,
+                     "warmup_s": warmup, "call_s": times}
+                )  # fmt: skip
+    if args.out:
+        meta = {"device": f"{device.platform} {device.device_kind}", "jax": jax.__version__}
+        with open(args.out, "w") as f:
+            json.dump({**meta, "args": vars(args), "rows": rows}, f, indent=1)
 
 
 if __name__ == "__main__":

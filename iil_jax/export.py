@@ -23,6 +23,7 @@ the written directory is loaded back and compared with the JAX actor on random o
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import importlib.util
 import json
@@ -278,10 +279,25 @@ def load_exported(out_dir: str | Path, module_name: str = "exported_policy") -> 
     return module.load(out_dir)
 
 
+def float32_compute(agent: Any) -> Any:
+    """The same agent with its pixel backbone computing in float32, as the export does.
+
+    A bfloat16 backbone (``encoder.dtype``) is a training-speed choice over float32 parameters;
+    the exported policy computes in float32, so parity is checked against this agent."""
+    if isinstance(agent, FlowBCAgent):
+        return agent.replace(policy=float32_compute(agent.policy))
+    enc = agent.config.encoder
+    if enc.dtype == "float32":
+        return agent
+    encoder = dataclasses.replace(enc, dtype="float32")
+    return agent.replace(config=dataclasses.replace(agent.config, encoder=encoder))
+
+
 def _verify(out_dir: Path, agent: Any, spec: dict[str, Any], obs_spec: ObsSpec) -> dict[str, float]:
-    """Max |torch - jax| per exported network on two random observations."""
+    """Max |torch - jax| per exported network on two random observations (JAX in float32)."""
     import torch
 
+    agent = float32_compute(agent)
     policy = load_exported(out_dir)
     obs = random_obs(obs_spec, batch=2, seed=1)
     obs_t = {k: torch.from_numpy(v) for k, v in obs.items()}
@@ -422,6 +438,8 @@ def export_agent(
             "control_hz": round(1.0 / env.control_dt, 6),
         },
         "encoder": enc,
+        # float32 here; training may have run the backbone in bf16 over the same weights
+        "trained_backbone_dtype": _policy_config(cfg.agent).encoder.dtype,
         "networks": networks,
         "agent_step": int(policy_agent.step),
         "config": config_lib.to_dict(cfg),

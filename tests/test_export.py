@@ -8,6 +8,7 @@ biases are zero, which would hide a wrong conv or bias mapping. Hidden layers ar
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -156,6 +157,27 @@ def test_qc_fql_student_and_teacher_match_jax(case, request):
     # the two networks differ, so the comparisons above cannot pass by accident
     assert max_diff(student, teacher) > 1e-3
     assert policy.chunk(student).shape == (4, cfg.agent.horizon, ACTION_DIM)
+
+
+def test_bfloat16_trained_agent_exports_its_float32_policy(qc_pixels, tmp_path):
+    """A bf16 backbone is a training choice: the export computes in float32 over the same
+    weights and matches the agent evaluated in float32, and the bf16 policy only roughly."""
+    cfg, agent, _ = qc_pixels
+    enc = dataclasses.replace(agent.config.encoder, dtype="bfloat16")
+    agent_cfg = dataclasses.replace(agent.config, encoder=enc)
+    agent16 = agent.replace(config=agent_cfg)
+    cfg16 = dataclasses.replace(cfg, agent=agent_cfg)
+    out = export.export_agent(cfg16, agent16, tmp_path, obs_spec=PIXEL_SPEC)
+    spec = json.loads((out / "policy.json").read_text())
+    assert spec["trained_backbone_dtype"] == "bfloat16"
+    policy = export.load_exported(out, "exported_bf16")
+    obs, obs_t = obs_pair(PIXEL_SPEC, batch=4)
+    key = jax.random.key(7)
+    with torch.no_grad():
+        student = policy(obs_t, jax_noise(key, (4, agent.chunk_dim)))
+    assert max_diff(student, jax.jit(agent.sample_actions)(obs, key)) < TOL
+    bf16_actions = jax.jit(agent16.sample_actions)(obs, key)
+    assert 0 < max_diff(student, bf16_actions) < 0.1
 
 
 def test_sac_actor_matches_jax_deterministic_and_sampled(sac_state):

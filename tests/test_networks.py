@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -85,6 +87,24 @@ def test_pixel_encoder_shares_backbone_across_cameras():
     assert not np.allclose(features, apply({"params": {"pixels": params}}, swapped))
 
 
+def test_bfloat16_backbone_keeps_float32_params_and_tracks_float32():
+    """Mixed precision: the same float32 parameters, computed in bf16, give nearly the same
+    features (bf16 keeps 8 mantissa bits) and float32 gradients."""
+    obs = pixel_obs(jax.random.key(0), n=4, size=64)
+    f32 = nets.ObsEncoder(TINY_ENCODER)
+    bf16 = nets.ObsEncoder(dataclasses.replace(TINY_ENCODER, dtype="bfloat16"))
+    variables = f32.init(jax.random.key(1), obs)
+    assert jax.tree.structure(variables) == jax.tree.structure(bf16.init(jax.random.key(1), obs))
+    out32, out16 = f32.apply(variables, obs), bf16.apply(variables, obs)
+    assert out16.dtype == jnp.float32
+    assert bool(jnp.all(jnp.isfinite(out16)))
+    np.testing.assert_allclose(out16, out32, atol=0.05)
+    assert not np.array_equal(out16, out32)  # the backbone did run in bf16
+    grads = jax.grad(lambda v: jnp.sum(bf16.apply(v, obs) ** 2))(variables)
+    assert all(g.dtype == jnp.float32 for g in jax.tree.leaves(grads))
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
+
+
 def test_state_encoder_passes_state_through():
     encoder = nets.ObsEncoder(nets.EncoderConfig())
     obs = {"state": jnp.arange(6.0).reshape(2, 3)}
@@ -100,6 +120,8 @@ def test_encoder_config_validation_names_field():
         nets.EncoderConfig(stage_widths=(4, 6), norm_groups=4).validate()
     with pytest.raises(ValueError, match="spatial_features"):
         nets.EncoderConfig(spatial_features=0).validate()
+    with pytest.raises(ValueError, match=r"encoder\.dtype"):
+        nets.EncoderConfig(dtype="float16").validate()
     nets.EncoderConfig().validate()
     TINY_ENCODER.validate()
 

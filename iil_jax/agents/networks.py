@@ -12,6 +12,7 @@ Observations are dict pytrees. State mode: ``{'state': float32[N, obs_dim]}``. P
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -90,6 +91,9 @@ def ensemblize(module_cls: type[nn.Module], num: int, in_axes: Any = None) -> ty
 # ----------------------------------------------------------------------------------------------
 
 
+COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
 @dataclasses.dataclass(frozen=True)
 class EncoderConfig:
     """Observation encoder settings (only the pixel path has parameters)."""
@@ -103,6 +107,10 @@ class EncoderConfig:
     spatial_features: int = 8  # learned spatial kernels per channel (HIL-SERL uses 8)
     bottleneck_dim: int = 256  # Dense + LayerNorm + tanh after the spatial embedding, per camera
     fusion_dims: tuple[int, ...] = (256,)  # MLP fusing camera embeddings with proprioception
+    # Compute dtype of the ResNet backbone. "bfloat16" halves its memory traffic and uses the
+    # GPU's bf16 tensor cores; parameters, norm statistics and everything after the backbone
+    # stay float32 (mixed precision), so checkpoints and exports do not change.
+    dtype: str = "float32"
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first impossible field."""
@@ -122,6 +130,10 @@ class EncoderConfig:
             raise ValueError("encoder.bottleneck_dim must be positive")
         if len(self.fusion_dims) == 0 or any(w <= 0 for w in self.fusion_dims):
             raise ValueError("encoder.fusion_dims must be a non-empty tuple of positive ints")
+        if self.dtype not in COMPUTE_DTYPES:
+            raise ValueError(
+                f"encoder.dtype must be one of {sorted(COMPUTE_DTYPES)}, got {self.dtype!r}"
+            )
 
 
 class BasicBlock(nn.Module):
@@ -130,40 +142,51 @@ class BasicBlock(nn.Module):
     width: int
     stride: int
     norm_groups: int
+    dtype: Any = jnp.float32  # compute dtype; parameters stay float32
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
+        conv = functools.partial(nn.Conv, self.width, use_bias=False, dtype=self.dtype)
+        norm = functools.partial(nn.GroupNorm, num_groups=self.norm_groups, dtype=self.dtype)
         residual = x
-        y = nn.Conv(self.width, (3, 3), (self.stride, self.stride), use_bias=False)(x)
-        y = nn.relu(nn.GroupNorm(num_groups=self.norm_groups)(y))
-        y = nn.Conv(self.width, (3, 3), use_bias=False)(y)
+        y = conv((3, 3), (self.stride, self.stride))(x)
+        y = nn.relu(norm()(y))
+        y = conv((3, 3))(y)
         # Zero-init the last norm scale so every block starts as identity (Goyal et al.).
-        y = nn.GroupNorm(num_groups=self.norm_groups, scale_init=nn.initializers.zeros)(y)
+        y = norm(scale_init=nn.initializers.zeros)(y)
         if residual.shape != y.shape:
-            residual = nn.Conv(self.width, (1, 1), (self.stride, self.stride), use_bias=False)(x)
-            residual = nn.GroupNorm(num_groups=self.norm_groups)(residual)
+            residual = norm()(conv((1, 1), (self.stride, self.stride))(x))
         return nn.relu(y + residual)
 
 
 class ResNet10(nn.Module):
     """ResNet-10 backbone: 7x7/2 stem, 3x3/2 max-pool, 4 stages of one basic block.
 
-    ``uint8[N, H, W, 3]`` (or float in [0, 255]) -> ``float32[N, H/32, W/32, stage_widths[-1]]``.
+    ``uint8[N, H, W, 3]`` (or float in [0, 255]) -> ``float32[N, H/32, W/32, stage_widths[-1]]``,
+    computed in ``dtype``.
     """
 
     stem_width: int = 64
     stage_widths: Sequence[int] = (64, 128, 256, 512)
     norm_groups: int = 4
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, images: jax.Array) -> jax.Array:
         x = images.astype(jnp.float32) / 255.0 - 0.5  # centred; no ImageNet stats without weights
-        x = nn.Conv(self.stem_width, (7, 7), (2, 2), padding=[(3, 3), (3, 3)], use_bias=False)(x)
-        x = nn.relu(nn.GroupNorm(num_groups=self.norm_groups)(x))
+        x = nn.Conv(
+            self.stem_width,
+            (7, 7),
+            (2, 2),
+            padding=[(3, 3), (3, 3)],
+            use_bias=False,
+            dtype=self.dtype,
+        )(x.astype(self.dtype))
+        x = nn.relu(nn.GroupNorm(num_groups=self.norm_groups, dtype=self.dtype)(x))
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding="SAME")
         for i, width in enumerate(self.stage_widths):
-            x = BasicBlock(width, stride=1 if i == 0 else 2, norm_groups=self.norm_groups)(x)
-        return x
+            x = BasicBlock(width, 1 if i == 0 else 2, self.norm_groups, self.dtype)(x)
+        return x.astype(jnp.float32)
 
 
 class SpatialLearnedEmbeddings(nn.Module):
@@ -205,7 +228,13 @@ class PixelEncoder(nn.Module):
         cfg = self.config
         keys = [k for k in cfg.image_keys if k in obs]
         images = jnp.concatenate([obs[k] for k in keys], axis=0)  # [K*N, H, W, 3]
-        backbone = ResNet10(cfg.stem_width, cfg.stage_widths, cfg.norm_groups, name="backbone")
+        backbone = ResNet10(
+            cfg.stem_width,
+            cfg.stage_widths,
+            cfg.norm_groups,
+            COMPUTE_DTYPES[cfg.dtype],
+            name="backbone",
+        )
         feature_maps = jnp.split(backbone(images), len(keys), axis=0)
         embeddings = []
         for key, fmap in zip(keys, feature_maps, strict=True):
