@@ -5,7 +5,12 @@ recomputes kinematics (`render.pose_data`) and renders every camera of every wor
 `obs_mode='pixels'` does at each control step. Rates: worlds/s (both cameras) and frames/s
 (= cameras x worlds/s). The qpos are reset states of the env (random starts), so each camera sees
 what it sees in training. `--physics` also times one control step of `BatchEnv.step` in state
-mode at the same batch, the yardstick of the issue's aim (rendering cheaper than one step).
+mode at the same batch, the yardstick of the issue's aim (rendering cheaper than one step), and
+`--pixel-step` one control step in pixels mode (physics, one batch render, terminal frames).
+
+`--cull off` renders every geom for every camera; `on` uses the env's per-camera fast sets
+(`WindowInsertionEnv.build_renderer`; exact, see render.py) with one decision per batch, as the
+env does under vmap; `both` times the two in one process. `full_used` reports that decision.
 
 Examples:
   python experiments/bench_render.py --batch 1,4,16                                   # CPU
@@ -38,26 +43,28 @@ def _start_qpos(env: WindowInsertionEnv, batch: int) -> jax.Array:
 
 
 def bench_render(env, renderer, qpos, batch_mode: str, repeats: int) -> dict:
-    def one(q):
-        return render.render_rgb(renderer, render.pose_data(env.smooth_model, env._template, q))
-
-    def poses(q):
-        return render.pose_data(env.smooth_model, env._template, q).geom_xpos
+    def pose(q):
+        return render.pose_data(env.smooth_model, env._template, q)
 
     def batched(f):
         return jax.jit(jax.vmap(f) if batch_mode == "vmap" else (lambda q: jax.lax.map(f, q)))
 
-    fn = batched(one)
+    if batch_mode == "vmap":  # as the env renders a vmapped batch: one culling decision
+        fn = jax.jit(lambda q: render.render_batch(renderer, jax.vmap(pose)(q)))
+    else:
+        fn = batched(lambda q: render.render_rgb(renderer, pose(q)))
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(qpos))
+    _, full = jax.block_until_ready(fn(qpos))
     compile_s = time.perf_counter() - t0
     seconds = median_time(fn, qpos, repeats=repeats)
-    kinematics_s = median_time(batched(poses), qpos, repeats=repeats)
+    kinematics_s = median_time(batched(lambda q: pose(q).geom_xpos), qpos, repeats=repeats)
     batch, ncam = qpos.shape[0], len(renderer.cameras)
     return {
         "worlds": batch,
         "cameras": list(renderer.cameras),
         "batch_mode": batch_mode,
+        "fast_set_geoms": [int(sum(c.ids.size for c in cs)) for cs in renderer.fast_classes],
+        "full_used": float(np.mean(np.asarray(full))),  # share of worlds drawn with every geom
         "seconds_per_call": seconds,
         "worlds_per_s": batch / seconds,
         "frames_per_s": batch * ncam / seconds,
@@ -140,8 +147,12 @@ def bench_warp_renderer(env, renderer, qpos, repeats: int) -> dict:
     }
 
 
-def bench_physics(impl: str, batch: int, batch_mode: str, repeats: int) -> dict:
-    env = WindowInsertionEnv(EnvConfig(impl=impl, batch_mode=batch_mode, num_envs=batch))
+def bench_physics(
+    impl: str, batch: int, batch_mode: str, repeats: int, obs_mode: str = "state"
+) -> dict:
+    env = WindowInsertionEnv(
+        EnvConfig(impl=impl, batch_mode=batch_mode, num_envs=batch, obs_mode=obs_mode)
+    )
     benv = BatchEnv(env)
     state = jax.jit(benv.reset)(jax.random.key(0))
     action = jnp.zeros((batch, 7)).at[:, 0].set(0.3).at[:, 6].set(1.0)
@@ -160,6 +171,10 @@ def main() -> None:
     p.add_argument("--groups", default="0,1,2", help="rendered geom groups (2 = the arm)")
     p.add_argument("--physics", action="store_true", help="also time one BatchEnv control step")
     p.add_argument(
+        "--pixel-step", action="store_true", help="also time one pixels-mode BatchEnv step"
+    )
+    p.add_argument("--cull", default="on", choices=["on", "off", "both"], help="see above")
+    p.add_argument(
         "--warp-renderer", action="store_true", help="also time MJX's Warp renderer (GPU only)"
     )
     p.add_argument("--out", default="", help="also write the summary JSON here")
@@ -167,18 +182,35 @@ def main() -> None:
 
     env = WindowInsertionEnv(EnvConfig(impl=args.impl))
     groups = tuple(int(g) for g in args.groups.split(","))
-    renderer = render.Renderer.build(
-        env.mj_model, ("wrist", "side"), args.size, args.size, geom_groups=groups
-    )
+    renderers = {}
+    if args.cull in ("off", "both"):
+        renderers["off"] = render.Renderer.build(
+            env.mj_model, ("wrist", "side"), args.size, args.size, geom_groups=groups
+        )
+    if args.cull in ("on", "both"):
+        if groups != (0, 1, 2) or args.size != 128:
+            p.error("--cull on uses the env's renderer: default --groups and --size only")
+        renderers["on"] = env.build_renderer()
+    renderer = next(iter(renderers.values()))
     batch_mode = resolve_batch_mode(args.batch_mode)
     results = []
     for batch in (int(b) for b in args.batch.split(",")):
         qpos = _start_qpos(env, batch)
-        row = bench_render(env, renderer, qpos, batch_mode, args.repeats)
+        row = {"worlds": batch}
+        for cull, r in renderers.items():
+            row[f"cull_{cull}"] = bench_render(env, r, qpos, batch_mode, args.repeats)
+        mode = resolve_batch_mode("auto")
         if args.physics:
-            phys = bench_physics(args.impl, batch, resolve_batch_mode("auto"), args.repeats)
+            phys = bench_physics(args.impl, batch, mode, args.repeats)
             row["physics"] = phys
-            row["render_over_physics"] = row["seconds_per_call"] / phys["control_step_s"]
+            for cull in renderers:
+                timed = row[f"cull_{cull}"]
+                timed["render_over_physics"] = timed["seconds_per_call"] / phys["control_step_s"]
+        if args.pixel_step:
+            row["pixel_step"] = bench_physics(args.impl, batch, mode, args.repeats, "pixels")
+            if args.physics:
+                pix, phys = row["pixel_step"]["control_step_s"], row["physics"]["control_step_s"]
+                row["pixel_step"]["over_state_step"] = pix / phys
         if args.warp_renderer:
             try:
                 row["warp_renderer"] = bench_warp_renderer(env, renderer, qpos, args.repeats)
@@ -194,6 +226,7 @@ def main() -> None:
         "image": [args.size, args.size, 3],
         "geom_groups": list(groups),
         "rendered_geoms": int(sum(c.ids.size for c in renderer.classes)),
+        "cull": args.cull,
         "results": results,
     }
     print(json.dumps(summary, indent=1))

@@ -219,7 +219,7 @@ def make_video_rollout(cfg: config_lib.Config, n_total: int, k: int):
         key_reset, key_act = jax.random.split(key)
         keys = jax.random.split(key_reset, n_total)[:k]
         init = jax.tree.map(lambda x: x[:k], starts(env, key_reset, n_total, pin, mask))
-        state = one._batched(env.reset, keys, init)
+        state = one.reset_worlds(keys, init)
 
         def record(s, alive):
             m = s.metrics
@@ -236,7 +236,7 @@ def make_video_rollout(cfg: config_lib.Config, n_total: int, k: int):
             chunk = jnp.where(need[:, None], agent.sample_actions(state.obs, key_a), chunk)
             index = jnp.where(need, 0, index)
             action = chunk.reshape(-1, h, ACTION_DIM)[jnp.arange(k), index]
-            nxt = _freeze(finished, state, one._batched(env.step, state, action), k)
+            nxt = _freeze(finished, state, one.step_worlds(state, action), k)
             success = success | (~finished & (nxt.info["success"] > 0))
             rec = record(nxt, ~finished)
             finished = finished | (nxt.done > 0)
@@ -274,7 +274,7 @@ def make_drawer(cfg: config_lib.Config, size: int, chunk: int = 32):
     template = mjx.make_data(env.smooth_model)
 
     def one(qpos):
-        return render.render_rgb(renderer, render.pose_data(env.smooth_model, template, qpos))
+        return render.render_rgb(renderer, render.pose_data(env.smooth_model, template, qpos))[0]
 
     batch = jax.jit(jax.vmap(one))
 

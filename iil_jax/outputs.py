@@ -147,7 +147,7 @@ class RunLogger:
             "env/diverged": int(out["diverged"].sum()),
         }
         for k, v in out.items():
-            if k.startswith("installer/"):
+            if k.startswith(("installer/", "env/")):  # per-step rates: their epoch mean
                 metrics[k] = float(np.mean(v))
         metrics.update(extra or {})
         return self.log(step, metrics, stage, seed)

@@ -164,6 +164,8 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
                 "diverged": ss.env.info["diverged"],
                 **out["metrics"],
             }
+            if "env/render_full" in ss.env.metrics:  # pixels: 1 where culling could not apply
+                rec["env/render_full"] = ss.env.metrics["env/render_full"]
             return (buf, ss, queue), rec
 
         keys = jax.random.split(key, steps)
@@ -216,7 +218,7 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
             chunk = jnp.where(need[:, None], agent.sample_actions(state.obs, key_a), chunk)
             index = jnp.where(need, 0, index)
             action = chunk.reshape(-1, h, ACTION_DIM)[jnp.arange(n), index]
-            nxt = eval_env._batched(eval_env.env.step, state, action)  # no auto-reset
+            nxt = eval_env.step_worlds(state, action)  # no auto-reset
             # finished worlds are frozen where they ended (Warp's shared buffers: scratch)
             nxt = jax.tree.map(
                 lambda a, b: (

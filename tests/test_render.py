@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -332,3 +334,129 @@ def test_pixels_env_step_sees_the_push(pixel_env):
     nxt = jax.jit(pixel_env.step)(state, jnp.zeros((2, 7)).at[:, 0].set(1.0).at[:, 6].set(1.0))
     _check_obs(pixel_env.env, nxt.obs)
     assert np.abs(np.asarray(nxt.obs["side"], int) - np.asarray(state.obs["side"], int)).max() > 50
+
+
+# ----------------------------------------------------------------------------- culling
+def test_fast_sets_leave_out_the_arm_links_no_camera_sees(pixel_env):
+    r = pixel_env.env.renderer
+    side, wrist = (set(r.culled[r.cameras.index(c)]) for c in ("side", "wrist"))
+    links = {g for g in range(r.geom_type.size) if 1 <= g <= 5}  # link0-link4, the arm's base
+    assert links <= side and links <= wrist
+    window = pixel_env.env.info.panel_geom
+    buck = set(pixel_env.env.info.buck_geoms)
+    for k in range(len(r.cameras)):  # each camera keeps the panel and (some of) the buck
+        kept = {int(g) for c in r.fast_classes[k] for g in c.ids}
+        assert window in kept and kept & buck and 0 in kept  # 0: the floor, never culled
+
+
+@pytest.fixture(scope="module")
+def culled_pair(pixel_env):
+    """Jitted (batched poses -> (images, full)) for the env's culled renderer and for one
+    without culling, and the start poses of two worlds."""
+    env = pixel_env.env
+    plain = render.Renderer.build(env.mj_model, ("wrist", "side"), *IMAGE_SHAPE[:2])
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def culled(d):
+        return render.render_batch(env.renderer, d)
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def full(d):
+        return render.render_batch(plain, d)
+
+    state = jax.jit(pixel_env.reset)(jax.random.key(3))
+    poses = jax.jit(jax.vmap(lambda q: render.pose_data(env.smooth_model, env._template, q)))(
+        state.data.qpos
+    )
+    return culled, full, poses, env.renderer
+
+
+def test_culling_gives_the_full_images_at_the_starts(culled_pair):
+    culled, plain, poses, _ = culled_pair
+    (fast, full_used), (ref, _) = culled(poses), plain(poses)
+    assert not bool(full_used)  # the starts lie inside the fast sets' envelope
+    for cam in ("wrist", "side"):
+        np.testing.assert_array_equal(np.asarray(fast[cam]), np.asarray(ref[cam]))
+
+
+def _into_side_view(poses, r, geom, world, depth, offset):
+    """`poses` with `geom` of `world` moved to `depth` m along the side camera's view axis,
+    `offset` m off it (right, up), as though the arm had swung there."""
+    cam = int(r.cam_ids[r.cameras.index("side")])
+    mat, pos = poses.cam_xmat[world, cam], poses.cam_xpos[world, cam]
+    point = pos - depth * mat[:, 2] + offset[0] * mat[:, 0] + offset[1] * mat[:, 1]
+    return poses.replace(geom_xpos=poses.geom_xpos.at[world, geom].set(point))
+
+
+def test_a_culled_geom_in_view_falls_back_to_the_full_scene(culled_pair):
+    """Exactness of the fallback, and that the test behind it is conservative: wherever a
+    culled geom shows in the full render, the batch takes the full path."""
+    culled, plain, poses, r = culled_pair
+    side = r.cameras.index("side")
+    geom = int(r.culled[side][-1])
+    # placements on the view axis short of the buck (0.14 m away) and across the view's edge
+    # (the side camera sees +-10 deg: +-0.018 m at 0.1 m)
+    rng = np.random.default_rng(0)
+    for depth, off in [(0.07, (0.0, 0.0))] + [
+        (float(rng.uniform(0.03, 0.2)), tuple(rng.uniform(-0.08, 0.08, 2))) for _ in range(5)
+    ]:
+        moved = _into_side_view(poses, r, geom, 1, depth, off)
+        (images, full_used), (ref, _) = culled(moved), plain(moved)
+        for cam in ("wrist", "side"):
+            np.testing.assert_array_equal(np.asarray(images[cam]), np.asarray(ref[cam]))
+        one = jax.tree.map(lambda a: a[1], moved)
+        seen = np.asarray(render.render(r, one, "side").geom_id == geom).any()
+        assert bool(full_used) or not seen, (depth, off)
+        if depth == 0.07:  # on the axis: seen, and the fast set alone would have missed it
+            assert seen and bool(full_used)
+            fast_only = np.asarray(render.render(r, one, "side", fast=True).rgb)
+            assert not np.array_equal(fast_only, np.asarray(ref["side"][1]))
+
+
+def test_vmapped_batch_env_renders_once_per_batch_like_map(pixel_env):
+    """BatchEnv under vmap renders the whole batch after the worlds reset (no per-world images)
+    and gets the same observation as the per-world path (lax.map); the step's structure is the
+    same too (traced: compiling it takes minutes on CPU)."""
+    cfg = pixel_env.env.cfg
+    vmapped = BatchEnv(WindowInsertionEnv(dataclasses.replace(cfg, batch_mode="vmap")))
+    assert vmapped._batch_images and not pixel_env._batch_images
+    key = jax.random.key(5)
+    a, b = jax.jit(vmapped.reset)(key), jax.jit(pixel_env.reset)(key)
+    own, _ = jax.jit(jax.vmap(vmapped.env.render_world))(a.data.qpos)
+    # vmapped and mapped IK differ in the last float bits, so the poses do too
+    np.testing.assert_allclose(a.obs["proprio"], b.obs["proprio"], atol=1e-5)
+    for cam in ("wrist", "side"):
+        np.testing.assert_array_equal(np.asarray(a.obs[cam]), np.asarray(own[cam]))
+        np.testing.assert_array_equal(np.asarray(a.info["terminal_obs"][cam]), a.obs[cam])
+        assert np.mean(np.asarray(a.obs[cam]) != np.asarray(b.obs[cam])) < 1e-3
+    assert np.asarray(a.metrics["env/render_full"]).tolist() == [0.0, 0.0]
+    action = jnp.zeros((2, 7)).at[:, 6].set(1.0)
+    nxt = jax.eval_shape(vmapped.step, a, action)
+    assert jax.tree.structure(nxt) == jax.tree.structure(jax.eval_shape(pixel_env.step, b, action))
+    _check_obs(vmapped.env, nxt.obs)
+    _check_obs(vmapped.env, nxt.info["terminal_obs"])
+
+
+def test_terminal_frames_use_spare_slots_then_a_full_pass():
+    """The finished worlds' last frames: none finished, up to `spare_renders` (spare slots), or
+    more (a pass over the batch) all give the stepped qpos's images where done (a batch of
+    another size rounds a few colours differently: +-1 of 255)."""
+    env = WindowInsertionEnv(EnvConfig(obs_mode="pixels", num_envs=4, batch_mode="vmap"))
+    benv = BatchEnv(env)
+    assert benv.spare_renders == 1
+    qpos = jax.jit(benv.reset)(jax.random.key(0)).data.qpos  # 4 different starts
+    want, _ = jax.jit(env.render_batch)(qpos)
+    blank = {c: jnp.zeros_like(want[c]) for c in want}
+    frames = jax.jit(chex.assert_max_traces(n=1)(benv._terminal_frames))
+    for done in ([0, 0, 0, 0], [0, 0, 1, 0], [1, 1, 0, 1]):
+        got = frames(qpos, jnp.asarray(done, bool), blank)
+        for cam in want:
+            for w, d in enumerate(done):
+                g = np.asarray(got[cam][w], int)
+                if not d:
+                    assert not g.any()
+                    continue
+                expect = np.asarray(want[cam][w], int)
+                assert np.abs(g - expect).max() <= 1 and np.mean(g != expect) < 1e-3

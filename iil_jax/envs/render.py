@@ -19,6 +19,15 @@ geom id report the first hit, translucent or not, which is what `mj_ray` returns
 
 The renderer reads only `geom_xpos`, `geom_xmat`, `cam_xpos`, `cam_xmat` of an `mjx.Data`, so any
 implementation's data works once its kinematics and `camlight` are current (`pose_data`).
+
+Culling. Every ray is tested against every geom, so the cost is rays x geoms. The side camera sees
+the panel edge and the buck, the wrist camera the panel, the buck and the tool: most arm links are
+in neither view. `Renderer.build(..., cull_qpos=...)` gives each camera a fast set of geoms: those
+whose bounding sphere, grown by `cull_margin`, meets the camera's view frustum at any of the given
+configurations. Rendering checks at run time whether any geom outside a camera's fast set can be
+seen (its bounding sphere meets the frustum); only if none can is the fast set used, so images are
+always exactly those of the full scene. `render_batch` takes that decision once for a whole batch
+(one real branch, where a vmapped per-world `cond` would run both sides).
 """
 
 from __future__ import annotations
@@ -80,6 +89,10 @@ class Renderer:
     width: int
     ray_dirs_cam: np.ndarray  # (ncam, H * W, 3) unit view rays in each camera's frame
     classes: tuple[_GeomClass, ...]  # visible geoms by type
+    fast_classes: tuple[tuple[_GeomClass, ...], ...]  # (ncam,) each camera's fast set, by type
+    culled: tuple[np.ndarray, ...]  # (ncam,) visible geoms left out of each camera's fast set
+    bound_radius: np.ndarray  # (ngeom,) bounding-sphere radius about geom_xpos (inf: planes)
+    frustum_normals: np.ndarray  # (ncam, 4, 3) outward unit normals of the side planes, cam frame
     has_translucent: bool
     geom_type: np.ndarray  # (ngeom,) mjtGeom of every model geom
     geom_size: np.ndarray  # (ngeom, 3)
@@ -98,11 +111,16 @@ class Renderer:
         height: int = 128,
         width: int = 128,
         geom_groups: tuple[int, ...] = (0, 1, 2),
+        cull_qpos: np.ndarray | None = None,
+        cull_margin: float = 0.1,
     ) -> Renderer:
         """Reads geoms, materials, lights and camera intrinsics from `m`.
 
         geom_groups: rendered geom groups (MuJoCo's viewer shows 0-2 by default). Collision-less
         visual geoms (the arm, group 2) are drawn: they are what the robot looks like.
+        cull_qpos: (n, nq) configurations spanning the expected motion; each camera's fast set is
+        the geoms whose bounding sphere, grown by `cull_margin` (m), meets its frustum at any of
+        them. None: no culling (every camera renders every geom).
         """
         cam_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in cameras])
         if (cam_ids < 0).any():
@@ -127,12 +145,21 @@ class Renderer:
             names = [mujoco.mjtGeom(t).name for t in sorted(unsupported)]
             raise ValueError(f"geom types {names} are not supported by the ray caster")
 
-        classes = []
-        for t in SUPPORTED_TYPES:
-            ids = np.flatnonzero(visible & (m.geom_type == t))
-            if ids.size:
-                size = m.geom_size[ids].astype(np.float32)
-                classes.append(_GeomClass(int(t), ids, size, rgba[ids, 3] < 1.0))
+        def by_type(mask: np.ndarray) -> tuple[_GeomClass, ...]:
+            classes = []
+            for t in SUPPORTED_TYPES:
+                ids = np.flatnonzero(mask & (m.geom_type == t))
+                if ids.size:
+                    size = m.geom_size[ids].astype(np.float32)
+                    classes.append(_GeomClass(int(t), ids, size, rgba[ids, 3] < 1.0))
+            return tuple(classes)
+
+        radius = _bound_radius(m)
+        normals = np.stack([_frustum_normals(float(m.cam_fovy[c]), height, width) for c in cam_ids])
+        fast = [visible.copy() for _ in cam_ids]
+        if cull_qpos is not None:
+            seen = _seen_at(m, cam_ids, normals, radius + cull_margin, np.atleast_2d(cull_qpos))
+            fast = [visible & seen[k] for k in range(len(cam_ids))]
 
         lights = np.asarray(m.light_dir, np.float32).reshape(-1, 3)
         lights = lights / np.linalg.norm(lights, axis=1, keepdims=True)
@@ -143,7 +170,11 @@ class Renderer:
             height=height,
             width=width,
             ray_dirs_cam=dirs.astype(np.float32),
-            classes=tuple(classes),
+            classes=by_type(visible),
+            fast_classes=tuple(by_type(f) for f in fast),
+            culled=tuple(np.flatnonzero(visible & ~f) for f in fast),
+            bound_radius=radius.astype(np.float32),
+            frustum_normals=normals.astype(np.float32),
             has_translucent=bool(np.any(visible & (rgba[:, 3] < 1.0))),
             geom_type=m.geom_type.copy(),
             geom_size=m.geom_size.astype(np.float32),
@@ -161,6 +192,54 @@ def _mean_texel(m: mujoco.MjModel, tex: int) -> np.ndarray:
     n, c = m.tex_height[tex] * m.tex_width[tex], m.tex_nchannel[tex]
     data = m.tex_data[m.tex_adr[tex] : m.tex_adr[tex] + n * c].reshape(n, c)
     return data[:, :3].mean(0).astype(np.float32) / 255.0
+
+
+def _bound_radius(m: mujoco.MjModel) -> np.ndarray:
+    """(ngeom,) radius of a sphere about each geom's centre that contains it; inf for planes."""
+    s = m.geom_size.astype(np.float64)
+    radius = np.full(m.ngeom, np.inf)
+    kind = m.geom_type
+    radius[kind == _GT.mjGEOM_SPHERE] = s[kind == _GT.mjGEOM_SPHERE, 0]
+    cap = kind == _GT.mjGEOM_CAPSULE
+    radius[cap] = s[cap, 0] + s[cap, 1]
+    cyl = kind == _GT.mjGEOM_CYLINDER
+    radius[cyl] = np.hypot(s[cyl, 0], s[cyl, 1])
+    box = kind == _GT.mjGEOM_BOX
+    radius[box] = np.linalg.norm(s[box], axis=1)
+    return radius
+
+
+def _frustum_normals(fovy_deg: float, height: int, width: int) -> np.ndarray:
+    """(4, 3) outward unit normals, in the camera frame, of the planes through the camera centre
+    that bound its view (right, left, top, bottom); the view lies on their negative side."""
+    tan_y = np.tan(np.deg2rad(fovy_deg) / 2.0)
+    tan_x = tan_y * width / height
+    n = np.array([[1, 0, tan_x], [-1, 0, tan_x], [0, 1, tan_y], [0, -1, tan_y]], np.float64)
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def _may_see(xp, cam_pos, cam_mat, normals, centres, radius):
+    """Whether spheres (centres (n, 3), radius (n,)) can meet a camera's view: not wholly behind
+    the camera nor outside a side plane. Conservative (true for some spheres outside a corner).
+    Works on numpy or jax arrays (`xp`)."""
+    p = (centres - cam_pos) @ cam_mat  # camera frame: columns of cam_mat are its axes
+    behind = p[:, 2] > radius  # the view looks along -z
+    outside = xp.any(p @ normals.T > radius[:, None], axis=1)
+    return ~(behind | outside)
+
+
+def _seen_at(m, cam_ids, normals, radius, qpos) -> np.ndarray:
+    """(ncam, ngeom) bool: geom may be seen by the camera at any of the (n, nq) configurations."""
+    d = mujoco.MjData(m)
+    seen = np.zeros((len(cam_ids), m.ngeom), bool)
+    for q in qpos:
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        for k, c in enumerate(cam_ids):
+            mat = d.cam_xmat[c].reshape(3, 3)
+            seen[k] |= _may_see(np, d.cam_xpos[c], mat, normals[k], d.geom_xpos, radius)
+    return seen
 
 
 def camera_rays(fovy_deg: float, height: int, width: int) -> np.ndarray:
@@ -282,14 +361,14 @@ def _min_hit(t, ids):
     return t_min, jnp.where(jnp.isfinite(t_min), g_min, -1)
 
 
-def _nearest(r: Renderer, data: mjx.Data, origin, dirs):
+def _nearest(classes: tuple[_GeomClass, ...], data: mjx.Data, origin, dirs):
     """Nearest opaque and nearest translucent hit of each ray: (t, geom) pairs, (R,) each, with
     t = inf and geom = -1 where there is none. One intersection pass serves both, and each kind
     takes one (t, geom) reduction over all its geoms: 10% faster on an H100 at 4,096 worlds than a
     min and an argmin per geom type, the same on CPU (experiments/RESULTS.md)."""
     nray = dirs.shape[0]
     parts = {False: ([], []), True: ([], [])}
-    for gc in r.classes:  # a few geom types: a static loop, each vectorised over geoms x rays
+    for gc in classes:  # a few geom types: a static loop, each vectorised over geoms x rays
         mat = data.geom_xmat[gc.ids]  # (n, 3, 3), local -> world
         o_local = jnp.einsum("nkj,nk->nj", mat, origin[None] - data.geom_xpos[gc.ids])
         d_world = [dirs[:, k][None, :] for k in range(3)]  # (1, R) each
@@ -355,13 +434,21 @@ def _shade(r: Renderer, normal, dirs, geom):
     return jnp.where((geom >= 0)[:, None], colour, jnp.asarray(BACKGROUND))
 
 
-def cast(r: Renderer, data: mjx.Data, origin: jax.Array, dirs: jax.Array):
-    """Casts rays from `origin` (3,) along unit `dirs` (R, 3), world frame.
+def cast(
+    r: Renderer,
+    data: mjx.Data,
+    origin: jax.Array,
+    dirs: jax.Array,
+    classes: tuple[_GeomClass, ...] | None = None,
+):
+    """Casts rays from `origin` (3,) along unit `dirs` (R, 3), world frame, against `classes`
+    (default: every visible geom).
 
     Returns rgb float32 (R, 3) in [0, 1], dist float32 (R,) with -1 for no hit, the first hit's
     geom int32 (R,) and the first opaque geom int32 (R,), -1 for none.
     """
-    (t_opaque, g_opaque), (t_glass, g_glass) = _nearest(r, data, origin, dirs)
+    classes = r.classes if classes is None else classes
+    (t_opaque, g_opaque), (t_glass, g_glass) = _nearest(classes, data, origin, dirs)
     colour = _shade(r, _normal(r, data, origin, dirs, t_opaque, g_opaque), dirs, g_opaque)
     t_first, g_first = t_opaque, g_opaque
     if r.has_translucent:
@@ -375,21 +462,78 @@ def cast(r: Renderer, data: mjx.Data, origin: jax.Array, dirs: jax.Array):
     return colour, dist, g_first, g_opaque
 
 
-def render(r: Renderer, data: mjx.Data, camera: str) -> Frame:
-    """Renders one camera of one world. Vmap over worlds for a batch."""
+def render(r: Renderer, data: mjx.Data, camera: str, fast: bool = False) -> Frame:
+    """Renders one camera of one world. Vmap over worlds for a batch.
+
+    fast: intersect only the camera's fast set; exact only where `needs_full` is false."""
     k = r.cameras.index(camera)
     cam = int(r.cam_ids[k])
     origin, cam_mat = data.cam_xpos[cam], data.cam_xmat[cam]
     dirs = jnp.asarray(r.ray_dirs_cam[k]) @ cam_mat.T  # camera frame -> world
-    colour, dist, geom, opaque = cast(r, data, origin, dirs)
+    classes = r.fast_classes[k] if fast else r.classes
+    colour, dist, geom, opaque = cast(r, data, origin, dirs, classes)
     shape = (r.height, r.width)
     rgb = jnp.round(colour * 255.0).astype(jnp.uint8).reshape(*shape, 3)
     return Frame(rgb, dist.reshape(shape), geom.reshape(shape), opaque.reshape(shape))
 
 
-def render_rgb(r: Renderer, data: mjx.Data) -> dict[str, jax.Array]:
-    """uint8 (H, W, 3) images of every camera of `r`, keyed by camera name (one world)."""
-    return {name: render(r, data, name).rgb for name in r.cameras}
+def needs_full(r: Renderer, data: mjx.Data) -> jax.Array:
+    """bool (): whether a geom outside some camera's fast set may be in that camera's view, so
+    that the fast sets would not give the full scene's images (one world)."""
+    flags = [jnp.zeros((), bool)]
+    for k, ids in enumerate(r.culled):
+        if ids.size:
+            cam = int(r.cam_ids[k])
+            seen = _may_see(
+                jnp,
+                data.cam_xpos[cam],
+                data.cam_xmat[cam],
+                jnp.asarray(r.frustum_normals[k]),
+                data.geom_xpos[ids],
+                jnp.asarray(r.bound_radius[ids]),
+            )
+            flags.append(jnp.any(seen))
+    return jnp.any(jnp.stack(flags))
+
+
+def _images(r: Renderer, data: mjx.Data, fast: bool) -> dict[str, jax.Array]:
+    return {name: render(r, data, name, fast).rgb for name in r.cameras}
+
+
+def _culls(r: Renderer) -> bool:
+    return any(ids.size for ids in r.culled)
+
+
+def render_rgb(r: Renderer, data: mjx.Data) -> tuple[dict[str, jax.Array], jax.Array]:
+    """Every camera of one world: ({camera: uint8 (H, W, 3)}, bool () whether the full geom
+    sets were needed). The choice is a `cond`, a real branch for one world or under `lax.map`;
+    vmapped it would run both sides, so batches use `render_batch`."""
+    if not _culls(r):
+        return _images(r, data, fast=False), jnp.ones((), bool)
+    full = needs_full(r, data)
+    images = jax.lax.cond(
+        full,
+        lambda d: _images(r, d, fast=False),
+        lambda d: _images(r, d, fast=True),
+        data,
+    )
+    return images, full
+
+
+def render_batch(r: Renderer, data: mjx.Data) -> tuple[dict[str, jax.Array], jax.Array]:
+    """Every camera of every world of a batched `data` (leading axis N): ({camera: uint8
+    (N, H, W, 3)}, bool () whether the full geom sets were used). One decision for the batch:
+    the fast sets are used only if they give every world its full images."""
+    if not _culls(r):
+        return jax.vmap(lambda d: _images(r, d, fast=False))(data), jnp.ones((), bool)
+    full = jnp.any(jax.vmap(lambda d: needs_full(r, d))(data))
+    images = jax.lax.cond(
+        full,
+        jax.vmap(lambda d: _images(r, d, fast=False)),
+        jax.vmap(lambda d: _images(r, d, fast=True)),
+        data,
+    )
+    return images, full
 
 
 def pose_data(m: mjx.Model, template: mjx.Data, qpos: jax.Array) -> mjx.Data:

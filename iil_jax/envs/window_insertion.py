@@ -191,12 +191,39 @@ class WindowInsertionEnv:
         assert self.mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
         self._base_friction = jnp.asarray(self.mj_model.geom_friction)
         # pixels mode: a JAX ray caster (render.py), which runs on CPU and inside vmap alike
-        self.renderer = (
-            render.Renderer.build(self.mj_model, CAMERAS, IMAGE_SHAPE[0], IMAGE_SHAPE[1])
-            if cfg.obs_mode == "pixels"
-            else None
-        )
+        self.renderer = self.build_renderer() if cfg.obs_mode == "pixels" else None
         self._gravity = float(-self.mj_model.opt.gravity[2])
+
+    def build_renderer(self) -> render.Renderer:
+        """The ray caster, each camera culled to the geoms it can see around the insertion: at
+        the staging pose, within the staging-to-seat travel plus a margin for the start noise
+        (5 mm, 5 deg over the panel) and recoveries. Anything else is still drawn exactly, on
+        the steps where it may be in view (render.py, Culling)."""
+        info = self.info
+        qpos = np.array(self._template.qpos)
+        qpos[info.arm_qpos_adr] = info.q_staging
+        pa = info.panel_qpos_adr
+        qpos[pa : pa + 3], qpos[pa + 3 : pa + 7] = info.staging_pos, info.seat_quat
+        margin = float(np.linalg.norm(info.seat_pos - info.staging_pos)) + 0.04
+        h, w = IMAGE_SHAPE[:2]
+        return render.Renderer.build(
+            self.mj_model, CAMERAS, h, w, cull_qpos=qpos, cull_margin=margin
+        )
+
+    def render_world(self, qpos: jax.Array) -> tuple[dict[str, jax.Array], jax.Array]:
+        """Camera images of one world at `qpos` (nq,): ({camera: uint8 (H, W, 3)}, bool ()
+        whether the full geom sets were needed). Fresh kinematics of this qpos: the stepped data's
+        geom poses predate the last substep's integration, and recomputing them with the JAX
+        smooth model gives the same images whichever impl stepped the physics."""
+        return render.render_rgb(
+            self.renderer, render.pose_data(self.smooth_model, self._template, qpos)
+        )
+
+    def render_batch(self, qpos: jax.Array) -> tuple[dict[str, jax.Array], jax.Array]:
+        """`render_world` for a batch (N, nq) with one culling decision for all: ({camera: uint8
+        (N, H, W, 3)}, bool ())."""
+        poses = jax.vmap(lambda q: render.pose_data(self.smooth_model, self._template, q))(qpos)
+        return render.render_batch(self.renderer, poses)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -257,8 +284,13 @@ class WindowInsertionEnv:
         q, _ = jax.lax.scan(body, jnp.asarray(info.q_staging, jnp.float32), None, length=iters)
         return q
 
-    def reset(self, key: jax.Array, init: InitialCondition | None = None) -> State:
-        """Starts an episode at `init`, or at a random initial condition drawn from `key`."""
+    def reset(
+        self, key: jax.Array, init: InitialCondition | None = None, images: bool = True
+    ) -> State:
+        """Starts an episode at `init`, or at a random initial condition drawn from `key`.
+
+        images=False (pixels mode): leave the camera images out of `obs`, for a caller that
+        renders a whole batch at once (`BatchEnv`)."""
         key_init, key_next = jax.random.split(key)
         if init is None:
             init = self.sample_initial_condition(key_init)
@@ -288,12 +320,14 @@ class WindowInsertionEnv:
         }
         summary = self._summarise(data, dyn, attached)
         zero = jnp.zeros(())
+        obs, metrics = self._observe(summary, data, dyn), self._metrics(summary, zero)
+        obs, metrics = self._render_into(obs, metrics, data.qpos, images)
         return State(
             data=data,
-            obs=self._observe(summary, data, dyn),
+            obs=obs,
             reward=zero,
             done=zero,
-            metrics=self._metrics(summary, zero),
+            metrics=metrics,
             info=state_info,
         )
 
@@ -321,8 +355,10 @@ class WindowInsertionEnv:
         d = mjx.solve(m, d) if d._impl.efc_J.size else d.replace(qacc=d.qacc_smooth)
         return mjx.euler(m, d)
 
-    def step(self, state: State, action: jax.Array) -> State:
-        """One 10 Hz control step: target update, suction logic, 50 OSC+physics substeps."""
+    def step(self, state: State, action: jax.Array, images: bool = True) -> State:
+        """One 10 Hz control step: target update, suction logic, 50 OSC+physics substeps.
+
+        images=False: as in `reset`."""
         c, info = self.cfg, self.info
         action = jnp.clip(jnp.nan_to_num(action), -1.0, 1.0)
         data = state.data
@@ -385,13 +421,16 @@ class WindowInsertionEnv:
             "success": f32(success),
         }
         obs = self._observe(summary, new_data, new_dyn)
-        obs = jax.tree.map(lambda a, b: jnp.where(diverged, a, b), state.obs, obs)
+        obs = {k: jnp.where(diverged, state.obs[k], v) for k, v in obs.items()}
+        # (a diverged world's data is its last finite state, so its images are those too)
+        metrics = self._metrics(summary, f32(diverged))
+        obs, metrics = self._render_into(obs, metrics, new_data.qpos, images)
         return State(
             data=new_data,
             obs=obs,
             reward=reward,
             done=f32(terminated | truncated),
-            metrics=self._metrics(summary, f32(diverged)),
+            metrics=metrics,
             info=new_info,
         )
 
@@ -448,7 +487,22 @@ class WindowInsertionEnv:
             "dropped": pos[2] < seat_pos[2] - c.drop_height,
         }
 
+    def _render_into(
+        self, obs: dict, metrics: dict, qpos: jax.Array, images: bool
+    ) -> tuple[dict, dict]:
+        """Pixels mode: the camera images into `obs`, and `env/render_full` (1 where they needed
+        every geom, 0 where culling applied) into `metrics`. images=False leaves both to a
+        caller that renders the batch at once (the flag is then 0 until it does)."""
+        if self.renderer is None:
+            return obs, metrics
+        full = jnp.zeros((), bool)
+        if images:
+            frames, full = self.render_world(qpos)
+            obs = {**obs, **frames}
+        return obs, {**metrics, "env/render_full": full.astype(jnp.float32)}
+
     def _observe(self, s: dict, data: mjx.Data, dyn: osc.ArmDynamics) -> dict[str, jax.Array]:
+        """The vector observations (proprio, and state in state mode); images: _render_into."""
         info = self.info
         proprio = jnp.concatenate(
             [
@@ -481,12 +535,6 @@ class WindowInsertionEnv:
                 ]
             )
             obs["state"] = state.astype(jnp.float32)
-        if self.cfg.obs_mode == "pixels":
-            # fresh kinematics of this qpos: the stepped data's geom poses predate the last
-            # substep's integration, and recomputing them with the JAX smooth model gives the
-            # same images whichever impl stepped the physics
-            poses = render.pose_data(self.smooth_model, self._template, data.qpos)
-            obs.update(render.render_rgb(self.renderer, poses))
         return obs
 
     def _metrics(self, s: dict, diverged: jax.Array) -> dict[str, jax.Array]:

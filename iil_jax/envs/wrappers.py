@@ -9,6 +9,13 @@ buffer sees correct (s, a, r, s') even across resets.
 Worlds are batched with `jax.vmap` on accelerators and with `jax.lax.map` on CPU, where vmapped
 MJX stepping is pathologically slow (one world at a time, each scanning its own substeps, was
 ~80x faster on XLA:CPU). `lax.map` also turns the reset `cond` into a real branch.
+
+Pixels under vmap: a vmapped step computes a fresh start for every world and keeps it only where
+one finished, so rendering inside the world's step would draw every world twice. Instead the
+worlds step and reset without images and the batch is rendered once, from the qpos it ends with
+(`WindowInsertionEnv.render_batch`, one culling decision for all). The last frames of finished
+worlds (`terminal_obs`) are drawn into a few spare slots (`spare_renders`), or for the whole
+batch on the rare step where more worlds finish at once.
 """
 
 from __future__ import annotations
@@ -42,6 +49,11 @@ class BatchEnv:
                 f"num_envs={env.cfg.num_envs}: build the env with num_envs >= {self.num_envs}"
             )
         self.batch_mode = resolve_batch_mode(env.cfg.batch_mode)
+        # pixels under vmap: the batch is rendered once per step (module doc)
+        self._batch_images = self.batch_mode == "vmap" and env.renderer is not None
+        # terminal frames drawn per step before a full pass: 1/16 of the worlds, many times the
+        # ~1% that finish per step once episodes desynchronise
+        self.spare_renders = max(1, -(-self.num_envs // 16))
 
     @classmethod
     def sized(cls, env: WindowInsertionEnv, num_envs: int) -> BatchEnv:
@@ -58,26 +70,36 @@ class BatchEnv:
 
     def reset(self, key: jax.Array, init: InitialCondition | None = None) -> State:
         """Batched reset: one key per world; `init` (batched, leading dim num_envs) pins starts."""
-        keys = jax.random.split(key, self.num_envs)
+        return self.reset_worlds(jax.random.split(key, self.num_envs), init)
+
+    def reset_worlds(self, keys: jax.Array, init: InitialCondition | None = None) -> State:
+        """`reset` from explicit per-world keys (num_envs,)."""
+        images = not self._batch_images
         if init is None:
-            state = self._batched(lambda k: self.env.reset(k), keys)
+            state = self._batched(lambda k: self.env.reset(k, images=images), keys)
         else:
-            state = self._batched(self.env.reset, keys, init)
-        return _with_terminal_obs(state)
+            state = self._batched(lambda k, i: self.env.reset(k, i, images), keys, init)
+        return _with_terminal_obs(self._render(state))
+
+    def step_worlds(self, state: State, action: jax.Array) -> State:
+        """Steps every world once *without* auto-reset (evaluation freezes finished worlds)."""
+        nxt = self._batched(lambda s, a: self.env.step(s, a, not self._batch_images), state, action)
+        return self._render(nxt)
 
     def step(self, state: State, action: jax.Array) -> State:
         """Steps (num_envs,) worlds with actions (num_envs, 7), resetting finished ones."""
         if self.batch_mode == "map":
             # one world at a time: the reset is a real branch, taken only by finished worlds
             def one(s, a):
-                nxt = self._step_world(s, a)
+                nxt = self._step_world(s, a, images=True)
                 return jax.lax.cond(nxt.done > 0, self._fresh, lambda x: x, nxt)
 
             return self._batched(one, state, action)
         # vmapped: every world computes a fresh start, finished ones take it. The select runs
         # outside vmap because Warp keeps its contact arrays shared by all worlds (not per world).
-        nxt = jax.vmap(self._step_world)(state, action)
-        fresh = jax.vmap(self._fresh)(nxt)
+        images = not self._batch_images
+        nxt = jax.vmap(lambda s, a: self._step_world(s, a, images))(state, action)
+        fresh = jax.vmap(lambda s: self._fresh(s, images))(nxt)
         done = nxt.done > 0
 
         def select(a, b):
@@ -85,17 +107,50 @@ class BatchEnv:
                 return b
             return jnp.where(done.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
 
-        return jax.tree.map(select, fresh, nxt)
+        out = self._render(jax.tree.map(select, fresh, nxt))
+        if not self._batch_images:
+            return out
+        frames = {c: out.obs[c] for c in self.env.renderer.cameras}
+        last = self._terminal_frames(nxt.data.qpos, done, frames)
+        return out.replace(info={**out.info, "terminal_obs": {**out.info["terminal_obs"], **last}})
 
-    def _step_world(self, state: State, action: jax.Array) -> State:
-        nxt = self.env.step(state, action)
+    def _render(self, state: State) -> State:
+        """Pixels under vmap: every world's images at its qpos, drawn for the batch at once."""
+        if not self._batch_images:
+            return state
+        frames, full = self.env.render_batch(state.data.qpos)
+        flag = jnp.broadcast_to(full.astype(jnp.float32), (self.num_envs,))
+        metrics = {**state.metrics, "env/render_full": flag}
+        return state.replace(obs={**state.obs, **frames}, metrics=metrics)
+
+    def _terminal_frames(self, qpos: jax.Array, done: jax.Array, frames: dict) -> dict:
+        """Images at the stepped `qpos` (N, nq) of the finished worlds (`done`), `frames` (the
+        observation's images, the same thing for every other world) elsewhere. Up to
+        `spare_renders` finished worlds are drawn in spare slots; more take a whole-batch pass."""
+        n, k = self.num_envs, self.spare_renders
+
+        def few(_):
+            idx = jnp.nonzero(done, size=k, fill_value=n)[0]  # (k,), n marks an unused slot
+            drawn, _ = self.env.render_batch(qpos[jnp.minimum(idx, n - 1)])
+            return {c: frames[c].at[idx].set(drawn[c], mode="drop") for c in frames}
+
+        def every(_):
+            drawn, _ = self.env.render_batch(qpos)
+            return {c: jnp.where(done[:, None, None, None], drawn[c], frames[c]) for c in frames}
+
+        count = jnp.sum(done)
+        branch = jnp.where(count == 0, 0, jnp.where(count <= k, 1, 2))
+        return jax.lax.switch(branch, (lambda _: frames, few, every), None)
+
+    def _step_world(self, state: State, action: jax.Array, images: bool) -> State:
+        nxt = self.env.step(state, action, images)
         return nxt.replace(info={**nxt.info, "terminal_obs": nxt.obs})
 
-    def _fresh(self, s: State) -> State:
+    def _fresh(self, s: State, images: bool = True) -> State:
         """A new episode from the world's own key; reward, done, metrics and end flags stay those
         of the step that just ended."""
         key_reset, _ = jax.random.split(s.info["rng"])
-        new = _with_terminal_obs(self.env.reset(key_reset))
+        new = _with_terminal_obs(self.env.reset(key_reset, images=images))
         keep = ("terminated", "truncated", "diverged", "success", "terminal_obs")
         info = {**new.info, **{k: s.info[k] for k in keep}}
         return new.replace(reward=s.reward, done=s.done, metrics=s.metrics, info=info)
