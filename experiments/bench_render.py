@@ -64,7 +64,8 @@ def bench_render(env, renderer, qpos, batch_mode: str, repeats: int) -> dict:
         "cameras": list(renderer.cameras),
         "batch_mode": batch_mode,
         "fast_set_geoms": [int(sum(c.ids.size for c in cs)) for cs in renderer.fast_classes],
-        "full_used": float(np.mean(np.asarray(full))),  # share of worlds drawn with every geom
+        # vmap: the batch's one decision (0 or 1); map: the share of worlds drawn in full
+        "full_used": float(np.mean(np.asarray(full))),
         "seconds_per_call": seconds,
         "worlds_per_s": batch / seconds,
         "frames_per_s": batch * ncam / seconds,

@@ -289,6 +289,9 @@ def make_train(cfg: config_lib.Config, num_seeds: int = 1) -> types.SimpleNamesp
             "--seeds with env.impl='warp' is not supported (Warp's contact buffers cannot be "
             "vmapped); use env.impl=jax or one seed per run"
         )
+    if num_seeds > 1 and cfg.env.render_cull:
+        # under the seed vmap the renderer's batch-wide cond would run both of its sides
+        cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, render_cull=False))
     p = _pure_phases(cfg)
     phases = types.SimpleNamespace(**vars(p))
     if num_seeds == 1:

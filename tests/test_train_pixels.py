@@ -83,3 +83,14 @@ def test_tiny_pixel_run_of_the_full_method_writes_every_output(tmp_path):
     assert math.isfinite(online["critic/loss"]) and math.isfinite(online["actor/flow_loss"])
     final = json.loads((run_dir / "final_eval.json").read_text())
     assert final["eval/episodes"] == 2 and 0.0 <= final["eval/success_rate"] <= 1.0
+
+
+def test_seed_sweeps_render_without_culling():
+    """Under a vmapped seed axis the renderer's batch-wide cond would run both sides, so a
+    pixel sweep draws every geom (the images are the same either way)."""
+    from iil_jax import train
+
+    cfg = config_lib.load_config("configs/qc_fql_pixels.yaml", ["env.num_envs=2"])
+    one, two = train.make_train(cfg, 1).env.renderer, train.make_train(cfg, 2).env.renderer
+    assert any(ids.size for ids in one.culled)
+    assert not any(ids.size for ids in two.culled)

@@ -25,9 +25,10 @@ the panel edge and the buck, the wrist camera the panel, the buck and the tool: 
 in neither view. `Renderer.build(..., cull_qpos=...)` gives each camera a fast set of geoms: those
 whose bounding sphere, grown by `cull_margin`, meets the camera's view frustum at any of the given
 configurations. Rendering checks at run time whether any geom outside a camera's fast set can be
-seen (its bounding sphere meets the frustum); only if none can is the fast set used, so images are
-always exactly those of the full scene. `render_batch` takes that decision once for a whole batch
-(one real branch, where a vmapped per-world `cond` would run both sides).
+seen (its bounding sphere meets the frustum); only if none can is the fast set used, so every ray
+hits what it hits in the full scene (colours agree up to float rounding: the two are different
+XLA programs). `render_batch` takes that decision once for a whole batch (one real branch, where
+a vmapped per-world `cond` would run both sides).
 """
 
 from __future__ import annotations
@@ -80,7 +81,8 @@ class _GeomClass:
 class Renderer:
     """Static render tables for one compiled model (host numpy; built once, never traced).
 
-    Use `Renderer.build(mj_model, ...)`, then the pure functions `render`, `render_rgb`, `cast`.
+    Use `Renderer.build(mj_model, ...)`, then the pure functions `render` (one camera),
+    `render_rgb` (every camera of one world), `render_batch` (of a batch), `cast` (any rays).
     """
 
     cameras: tuple[str, ...]

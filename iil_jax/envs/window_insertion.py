@@ -67,6 +67,9 @@ class EnvConfig:
     max_qvel: float = 100.0  # rad/s or m/s: beyond this (or non-finite) a world has diverged
     workspace: float = 0.12  # m: targets are kept within this box around the staging pose
     warp_contacts_per_world: int = 40  # impl=warp buffer: up to 8 box-box contacts x 5 surfaces
+    # pixels: per-camera fast geom sets (render.py, Culling). Its batch-wide choice is a real
+    # branch only where no seed axis is vmapped, so the trainer turns it off for --seeds
+    render_cull: bool = True
 
     @property
     def n_substeps(self) -> int:
@@ -206,8 +209,9 @@ class WindowInsertionEnv:
         qpos[pa : pa + 3], qpos[pa + 3 : pa + 7] = info.staging_pos, info.seat_quat
         margin = float(np.linalg.norm(info.seat_pos - info.staging_pos)) + 0.04
         h, w = IMAGE_SHAPE[:2]
+        cull = qpos if self.cfg.render_cull else None
         return render.Renderer.build(
-            self.mj_model, CAMERAS, h, w, cull_qpos=qpos, cull_margin=margin
+            self.mj_model, CAMERAS, h, w, cull_qpos=cull, cull_margin=margin
         )
 
     def render_world(self, qpos: jax.Array) -> tuple[dict[str, jax.Array], jax.Array]:
@@ -492,7 +496,8 @@ class WindowInsertionEnv:
     ) -> tuple[dict, dict]:
         """Pixels mode: the camera images into `obs`, and `env/render_full` (1 where they needed
         every geom, 0 where culling applied) into `metrics`. images=False leaves both to a
-        caller that renders the batch at once (the flag is then 0 until it does)."""
+        caller that renders the batch at once (the flag is then 0 until it does; `BatchEnv`
+        under vmap sets it to its one decision for the batch)."""
         if self.renderer is None:
             return obs, metrics
         full = jnp.zeros((), bool)

@@ -82,7 +82,8 @@ class BatchEnv:
         return _with_terminal_obs(self._render(state))
 
     def step_worlds(self, state: State, action: jax.Array) -> State:
-        """Steps every world once *without* auto-reset (evaluation freezes finished worlds)."""
+        """Steps every world once *without* auto-reset (evaluation freezes finished worlds);
+        `info['terminal_obs']` stays as it was."""
         nxt = self._batched(lambda s, a: self.env.step(s, a, not self._batch_images), state, action)
         return self._render(nxt)
 
@@ -131,7 +132,8 @@ class BatchEnv:
 
         def few(_):
             idx = jnp.nonzero(done, size=k, fill_value=n)[0]  # (k,), n marks an unused slot
-            drawn, _ = self.env.render_batch(qpos[jnp.minimum(idx, n - 1)])
+            # unused slots draw a finished world again (its culling decision is taken anyway)
+            drawn, _ = self.env.render_batch(qpos[jnp.where(idx < n, idx, idx[0])])
             return {c: frames[c].at[idx].set(drawn[c], mode="drop") for c in frames}
 
         def every(_):
