@@ -98,8 +98,9 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
     control = sharing.ControlSharing(installer, benv)
     agent_cls = AGENTS[cfg.method["agent"]]
     b = benv.num_envs
-    # Stage I records about num_demos episodes, as the paper's installer does, not one per world
-    # of a large batch: each demo world runs whole horizons, restarting when it seats
+    # Stage I keeps num_demos episodes, as the paper's installer gives: a few demo worlds run
+    # long enough for each to finish its share (an episode lasts at most a horizon), and
+    # replay.from_episodes keeps their first episodes, not every restart after a seat
     demo_env = BatchEnv(env, min(b, cfg.train.num_demos))
     demo_steps = math.ceil(cfg.train.num_demos / demo_env.num_envs) * cfg.env.horizon
 
@@ -129,12 +130,12 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
         keys = ("obs", "action", "reward", "terminated", "truncated", "next_obs")
         trans = {k: rec[k] for k in keys}
         trans["intervened"] = jnp.zeros_like(rec["terminated"])  # demos are not takeovers
-        offline = replay.init(jax.tree.map(lambda x: x[0], trans), demo_steps * demo_env.num_envs)
-        offline = replay.insert_sequence(offline, trans)
+        offline, keep = replay.from_episodes(trans, cfg.train.num_demos)
+        ended = keep & ((rec["terminated"] > 0) | (rec["truncated"] > 0))
         stats = {
-            "train/demo_episodes_seated": jnp.sum(rec["success"]),
-            "train/demo_episodes": jnp.sum(rec["terminated"] | rec["truncated"]),
-            "train/demo_transitions": jnp.asarray(demo_steps * demo_env.num_envs),
+            "train/demo_episodes_seated": jnp.sum(keep & (rec["success"] > 0)),
+            "train/demo_episodes": jnp.sum(ended),
+            "train/demo_transitions": offline.size,
         }
         return offline, stats
 

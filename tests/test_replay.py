@@ -312,3 +312,39 @@ def test_offline_half_draws_takeovers_in_proportion():
     none = none.replace(data={**none.data, "intervened": jnp.zeros_like(none.data["intervened"])})
     batch = sample(offline, none, jax.random.key(1), 512, 3, 0.9, True)
     assert (np.asarray(batch["valid"][:256, 0]) == 1).all()
+
+
+@pytest.mark.parametrize(("num_envs", "num_episodes"), [(3, 3), (3, 7), (4, 2)])
+def test_from_episodes_keeps_the_first_episodes_round_robin(num_envs, num_episodes):
+    """Against a Python loop: env e's k-th episode is kept iff k * B + e < num_episodes; the
+    kept steps lie in one column, env by env, in time order; chunks never leave them."""
+    history = make_history(num_envs, 40, seed=num_envs + num_episodes, p_term=0.12)
+    done = history["terminated"] | history["truncated"]
+    want = []  # (t, env) of every kept step, in the order the buffer must hold them
+    for e in range(num_envs):
+        k = 0
+        for t in range(done.shape[0]):
+            if k * num_envs + e < num_episodes:
+                want.append((t, e))
+            k += int(done[t, e])
+    buffer, keep = jax.jit(replay.from_episodes, static_argnums=1)(
+        jax.tree.map(jnp.asarray, history), num_episodes
+    )
+    assert int(buffer.size) == len(want) == int(np.sum(keep)) and buffer.num_envs == 1
+    ts, es = (np.array(v) for v in zip(*want, strict=True))
+    state = np.asarray(buffer.data["obs"]["state"][: len(want), 0])
+    np.testing.assert_array_equal(state[:, 0], ts)  # time
+    np.testing.assert_array_equal(state[:, 1], es)  # env
+    kept_ends = np.asarray(buffer.data["terminated"][:, 0] | buffer.data["truncated"][:, 0])
+    assert kept_ends[: len(want)].sum() == min(num_episodes, int(done.sum()))
+    assert not kept_ends[len(want) :].any()  # the rest writes no final frames
+    # every sampled chunk starts at a kept step and reads only kept steps as valid
+    batch = replay.sample_chunks(buffer, jax.random.key(0), 256, 4, 0.9)
+    starts = np.asarray(batch["observations"]["state"])
+    assert {(int(a), int(b)) for a, b in starts[:, :2]} <= set(want)
+    # a bootstrapped target reads a kept step or the final frame (time + 0.5) of a kept end
+    boot = np.asarray(batch["bootstrap"]) > 0
+    nxt = np.asarray(batch["next_observations"]["state"])[boot]
+    assert boot.any()
+    for t, e in nxt[:, :2]:
+        assert (int(t), int(e)) in set(want) or (t % 1 == 0.5 and (int(t), int(e)) in set(want))

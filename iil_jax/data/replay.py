@@ -198,6 +198,36 @@ def insert_sequence(buffer: ReplayBuffer, transitions: Transition) -> ReplayBuff
     return buffer
 
 
+def from_episodes(transitions: Transition, num_episodes: int) -> tuple[ReplayBuffer, jax.Array]:
+    """A static buffer holding the first ``num_episodes`` episodes of lockstep records (leaves
+    ``[T, B, ...]``, with ``next_obs``), dealt round-robin over envs: each env's first episode,
+    then each env's second, ... (so ``B`` demo worlds give ``num_episodes`` demonstrations, not
+    one per world per reset).
+
+    The buffer has one env column holding the episodes one after another (env 0's in time
+    order, then env 1's, ...), and its size is the number of steps kept: the rest of the
+    records fill the rows behind it, never sampled, with their episode ends cleared so that
+    they write no final frames. Returns (buffer, keep ``bool[T, B]``: the steps it holds).
+    """
+    done = (transitions["terminated"] > 0) | (transitions["truncated"] > 0)  # [T, B]
+    t, b = done.shape
+    episode = jnp.cumsum(done, axis=0) - done  # which of its env's episodes a step is in
+    keep = episode * b + jnp.arange(b) < num_episodes
+    order = jnp.argsort(~keep.T.reshape(-1), stable=True)  # kept steps first, env-major
+    kept = keep.T.reshape(-1)[order]
+
+    def stream(x: jax.Array) -> jax.Array:
+        return jnp.swapaxes(x, 0, 1).reshape(t * b, *x.shape[2:])[order][:, None]
+
+    flat = jax.tree.map(stream, transitions)
+    for name in ("terminated", "truncated"):
+        flat[name] = jnp.where(kept[:, None], flat[name], jnp.zeros_like(flat[name]))
+    buffer = init(jax.tree.map(lambda x: x[0], flat), t * b, final_capacity=num_episodes)
+    buffer = insert_sequence(buffer, flat)
+    size = jnp.sum(keep).astype(jnp.int32)
+    return buffer.replace(ptr=size % buffer.rows, size=size), keep
+
+
 def gather_chunks(
     buffer: ReplayBuffer, ages: jax.Array, envs: jax.Array, horizon: int, gamma: float
 ) -> Batch:
