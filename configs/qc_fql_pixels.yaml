@@ -6,7 +6,7 @@
 # stored once per step (next frames are not duplicated; README, Pixel observations):
 #   online buffer  200,000 x ~96 KiB             ~19.7 GB
 #   final frames   24 per world x 256 worlds     ~0.6 GB  (replay.init: rows // 32 for images)
-#   demos          20 worlds x 600 steps          ~1.2 GB
+#   demos          20 worlds x 600 steps          ~1.2 GB  (room for 20 full-length episodes)
 # ~21.5 GB. The collection program updates the buffer in place (it is donated). Measured on one
 # H100: a 30.3 GiB peak with the encoders' activations, 20.5 GiB in use between epochs
 # (system/device_peak_gib; experiments/RESULTS.md). 200,000 is also HIL-SERL's buffer size.

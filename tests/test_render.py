@@ -460,3 +460,26 @@ def test_terminal_frames_use_spare_slots_then_a_full_pass():
                     continue
                 expect = np.asarray(want[cam][w], int)
                 assert np.abs(g - expect).max() <= 1 and np.mean(g != expect) < 1e-3
+
+
+@pytest.mark.slow
+def test_vmapped_pixel_step_matches_the_per_world_step(pixel_env):
+    """A jitted vmapped pixel step (one batch render, terminal frames in spare slots) against
+    the lax.map step, with one of the two worlds at its last step so that it resets."""
+    cfg = pixel_env.env.cfg
+    vmapped = BatchEnv(WindowInsertionEnv(dataclasses.replace(cfg, batch_mode="vmap")))
+    state = jax.jit(pixel_env.reset)(jax.random.key(2))
+    step_count = state.info["step"].at[1].set(cfg.horizon - 1)  # world 1 times out now
+    state = state.replace(info={**state.info, "step": step_count})
+    action = jnp.zeros((2, 7)).at[:, 0].set(0.5).at[:, 6].set(1.0)
+    a, b = jax.jit(vmapped.step)(state, action), jax.jit(pixel_env.step)(state, action)
+    assert np.asarray(a.done).tolist() == np.asarray(b.done).tolist() == [0.0, 1.0]
+    for tree in ("obs", "terminal"):
+        x = a.obs if tree == "obs" else a.info["terminal_obs"]
+        y = b.obs if tree == "obs" else b.info["terminal_obs"]
+        np.testing.assert_allclose(x["proprio"], y["proprio"], atol=1e-4)
+        for cam in ("wrist", "side"):
+            diff = np.abs(np.asarray(x[cam], int) - np.asarray(y[cam], int))
+            assert np.mean(diff > 1) < 1e-3, (tree, cam)
+    # world 1's last frame is not its reset frame
+    assert not np.array_equal(a.obs["side"][1], a.info["terminal_obs"]["side"][1])
