@@ -51,8 +51,8 @@ class BatchEnv:
         self.batch_mode = resolve_batch_mode(env.cfg.batch_mode)
         # pixels under vmap: the batch is rendered once per step (module doc)
         self._batch_images = self.batch_mode == "vmap" and env.renderer is not None
-        # terminal frames drawn per step before a full pass: 1/16 of the worlds, many times the
-        # ~1% that finish per step once episodes desynchronise
+        # terminal frames drawn per step before a full pass: 1/16 of the worlds. Episodes last
+        # 50-600 steps, so once they desynchronise 0.2-2% of worlds finish per step
         self.spare_renders = max(1, -(-self.num_envs // 16))
 
     @classmethod
