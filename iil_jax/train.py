@@ -314,8 +314,9 @@ def make_train(cfg: config_lib.Config, num_seeds: int = 1) -> types.SimpleNamesp
         phases.update = jax.jit(
             jax.vmap(p.update, in_axes=(0, 0, 0, 0, None, None)), static_argnums=(4, 5)
         )
-        # every seed is judged on the same held-out episodes
-        phases.evaluate = jax.jit(jax.vmap(p.evaluate, in_axes=(0, None, None)))
+        # every seed is judged on the same held-out episodes (and pinned starts, if given)
+        evaluate = jax.vmap(p.evaluate, in_axes=(0, None, None))
+        phases.evaluate = jax.jit(lambda agent, key, init=None: evaluate(agent, key, init))
     phases.num_seeds = num_seeds
     return phases
 

@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -73,6 +74,30 @@ def test_bad_seeds_and_resumes_are_rejected(tmp_path, capsys):
     assert "warp" in capsys.readouterr().err
     assert train.main(["--resume", str(tmp_path), "--no-compile-cache"]) == 2
     assert "no checkpoints found" in capsys.readouterr().err
+
+
+def test_a_seed_sweep_traces_every_phase_with_the_arguments_run_passes():
+    """The vmapped phases of `--seeds` (traced, not compiled: the slow test below runs them)."""
+    cfg = _tiny_config(None)
+    phases = train.make_train(cfg, 2)
+    key_init, key_demo, key_train = train._split(train.seed_keys((0, 1)), 3)
+    agent, online, collector = jax.eval_shape(phases.init, key_init)
+    offline, stats = jax.eval_shape(phases.stage_one, key_demo)
+    agent, _ = jax.eval_shape(
+        lambda a, k: phases.update(a, offline, online, k, 2, True), agent, key_train
+    )
+    online, collector, out = jax.eval_shape(
+        lambda a, k, on: phases.collect(a, online, collector, k, 3, on),
+        agent,
+        key_train,
+        jnp.asarray(True),
+    )
+    agent, _ = jax.eval_shape(
+        lambda a, k: phases.update(a, offline, online, k, 2, False), agent, key_train
+    )
+    result = jax.eval_shape(phases.evaluate, agent, jax.random.key(0))
+    for leaves in (stats, out, result):
+        assert all(x.shape[:1] == (2,) for x in jax.tree.leaves(leaves))  # one row per seed
 
 
 def _rows(run_dir):
