@@ -190,6 +190,7 @@ class RunLogger:
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        from matplotlib.ticker import EngFormatter, MaxNLocator
 
         def series(key):
             pts = [
@@ -216,6 +217,9 @@ class RunLogger:
         axes[2].set(title="cumulative takeover", xlabel="environment steps", ylabel="minutes")
         for ax in axes:
             ax.grid(alpha=0.3)
+            # Step counts reach 10^5-10^7: "200k" ticks, few enough not to run into each other.
+            ax.xaxis.set_major_formatter(EngFormatter(sep=""))
+            ax.xaxis.set_major_locator(MaxNLocator(5))
         fig.tight_layout()
         fig.savefig(self.run_dir / "curves.png", dpi=110)
         plt.close(fig)
