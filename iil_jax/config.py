@@ -30,6 +30,7 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
     """Checks `value` against annotation `tp` (int may stand for float; lists become tuples)."""
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):
+        value = {} if value is None else value  # a section whose keys are all commented out
         if not isinstance(value, dict):
             raise ConfigError(f"{path}: expected a mapping, got {value!r}")
         return from_dict(tp, value, path)
@@ -232,20 +233,27 @@ class Config:
 
 def build_config(values: dict[str, Any]) -> Config:
     """Config from a nested mapping (a YAML file merged with overrides), fully validated."""
-    values = dict(values)
-    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(Config)})
+    names = [f.name for f in dataclasses.fields(Config)]
+    unknown = sorted(set(values) - set(names))
     if unknown:
         raise ConfigError(f"unknown key {unknown[0]} (valid: agent, env, installer, train)")
-    train = from_dict(TrainConfig, values.get("train", {}), "train")
+    sections = {}
+    for name in names:
+        section = values.get(name)
+        section = {} if section is None else section  # all its keys commented out
+        if not isinstance(section, dict):
+            raise ConfigError(f"{name}: expected a section of keys, got {section!r}")
+        sections[name] = dict(section)
+    train = from_dict(TrainConfig, sections["train"], "train")
     validate_tree(train, "train.")
     method = METHODS[train.method]
-    agent_values = dict(values.get("agent", {}))
+    agent_values = sections["agent"]
     if "horizon" in method and "horizon" not in agent_values:
         agent_values["horizon"] = method["horizon"]
     agent = from_dict(AGENT_CONFIGS[method["agent"]], agent_values, "agent")
     cfg = Config(
-        env=from_dict(EnvConfig, values.get("env", {}), "env"),
-        installer=from_dict(InstallerConfig, values.get("installer", {}), "installer"),
+        env=from_dict(EnvConfig, sections["env"], "env"),
+        installer=from_dict(InstallerConfig, sections["installer"], "installer"),
         train=train,
         agent=agent,
     )

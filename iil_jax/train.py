@@ -559,12 +559,14 @@ def parse_seeds(text: str | None) -> tuple[int, ...] | None:
     return seeds
 
 
-def main(argv: list[str] | None = None) -> int:
+def parser() -> argparse.ArgumentParser:
+    """The command line of `python -m iil_jax.train`."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--config", default=None, help="YAML config (default: configs/default.yaml)")
     p.add_argument(
         "--set",
         nargs="*",
+        action="extend",  # a repeated --set adds to the earlier ones
         default=[],
         metavar="KEY=VALUE",
         help="overrides, e.g. --set agent.alpha=30 env.num_envs=4096",
@@ -586,7 +588,12 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="do not keep compiled programs in ~/.cache/iil_jax (re-runs start faster)",
     )
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
     t_start = time.perf_counter()
+    p = parser()
     args = p.parse_args(argv)
     if args.walltime_min < 0:
         p.error(f"--walltime-min must be >= 0, got {args.walltime_min}")
@@ -602,8 +609,15 @@ def main(argv: list[str] | None = None) -> int:
                     "--resume continues a run with its saved config and seeds; drop --config, "
                     "--set and --seeds"
                 )
-            run_dir = Path(args.resume)
+            # the run directory, also when given its checkpoints/ or one step's directory
+            root, step = checkpoint.locate(args.resume)
+            run_dir = root.parent
             meta = checkpoint.read_meta(run_dir)
+            if step is not None and step != meta["epoch"]:
+                raise config_lib.ConfigError(
+                    f"--resume {args.resume}: a run resumes from its last checkpoint "
+                    f"({meta['epoch']}), not checkpoint {step}; give the run directory {run_dir}"
+                )
             cfg = config_lib.build_config(meta["config"])
             seeds = tuple(meta["seeds"])
         else:

@@ -44,6 +44,8 @@ TINY = [
         ("agent.horizon=0", "agent.horizon"),
         ("train.warmup_steps=-5", "train.warmup_steps"),
         ("nonsense=1", "nonsense"),
+        ("train=5", "train"),
+        ("agent=foo", "agent"),
     ],
 )
 def test_bad_configs_are_rejected_naming_the_key(override, key):
@@ -58,6 +60,16 @@ def test_every_method_config_loads():
     assert config_lib.load_config("configs/fql_h1.yaml").agent.horizon == 1
     cfg = config_lib.load_config(train.DEFAULT_CONFIG, ["agent.alpha=30", "env.num_envs=8"])
     assert cfg.agent.alpha == 30.0 and cfg.env.num_envs == 8
+
+
+def test_empty_sections_keep_their_defaults_and_repeated_sets_add_up(tmp_path):
+    path = tmp_path / "sparse.yaml"
+    path.write_text("train:\n  # seed: 3\nagent:\nenv:\n  num_envs: 2\n")  # null sections
+    cfg = config_lib.load_config(path, ["agent.encoder.dtype=bfloat16"])
+    assert cfg.env.num_envs == 2 and cfg.train == config_lib.TrainConfig()
+    assert cfg.agent.encoder.dtype == "bfloat16"
+    args = train.parser().parse_args(["--set", "env.num_envs=8", "--set", "agent.alpha=30"])
+    assert args.set == ["env.num_envs=8", "agent.alpha=30"]
 
 
 def test_main_rejects_a_bad_config_before_compiling(capsys):
@@ -273,6 +285,25 @@ def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method
     assert any(k.startswith("installer/") for k in online_rows[-1])
     if config_lib.METHODS[method]["interventions"] is False:
         assert all(r["installer/intervention_rate"] == 0 for r in online_rows)
+
+
+def test_a_resume_given_a_checkpoint_path_continues_in_its_run_directory(
+    tmp_path, monkeypatch, capsys
+):
+    cfg = config_lib.load_config(None, TINY)
+    run_dir = tmp_path / "run"
+    mngr = checkpoint.manager(run_dir / checkpoint.CHECKPOINT_DIR)
+    meta = {"config": config_lib.to_dict(cfg), "seeds": [0], "env_steps": 0}
+    for epoch in (1, 2):
+        checkpoint.save(mngr, epoch, {"w": jnp.zeros(2)}, {"s": jnp.ones(1)}, meta)
+    seen = []
+    monkeypatch.setattr(train, "run", lambda cfg, logger, *a, **k: seen.append(logger.run_dir))
+    ckpts = run_dir / checkpoint.CHECKPOINT_DIR
+    for path in (run_dir, ckpts, ckpts / "2"):
+        assert train.main(["--resume", str(path), "--no-compile-cache"]) == train.EXIT_RESUME
+    assert seen == [run_dir] * 3  # outputs and new checkpoints go to the run, not inside it
+    assert train.main(["--resume", str(ckpts / "1"), "--no-compile-cache"]) == 2
+    assert "last checkpoint (2)" in capsys.readouterr().err
 
 
 def test_a_walltime_stop_exits_with_the_resume_status(tmp_path, monkeypatch):
