@@ -147,7 +147,9 @@ class RunLogger:
             "env/diverged": int(out["diverged"].sum()),
         }
         for k, v in out.items():
-            if k.startswith(("installer/", "env/")):  # per-step rates: their epoch mean
+            if k.startswith("installer/episode/"):  # running counts: read where episodes end
+                metrics[k] = float(np.mean(v[done])) if episodes else math.nan
+            elif k.startswith(("installer/", "env/")):  # per-step rates: their epoch mean
                 metrics[k] = float(np.mean(v))
         metrics.update(extra or {})
         return self.log(step, metrics, stage, seed)

@@ -1,21 +1,56 @@
-"""Run outputs: metrics files, and TensorBoard event files read back as TFRecords."""
+"""Run outputs: an epoch's metrics row, and TensorBoard event files read back as TFRecords."""
 
 from __future__ import annotations
 
 import importlib.util
+import math
 import struct
 
+import numpy as np
 import pytest
 
 from iil_jax import config as config_lib
 from iil_jax import train
 from iil_jax.outputs import RunLogger
 
-event_pb2 = pytest.importorskip("tensorboardX.proto.event_pb2")
+needs_tb = pytest.mark.skipif(
+    importlib.util.find_spec("tensorboardX") is None, reason="tensorboardX (.[tb]) not installed"
+)
+
+
+def test_an_epochs_row_reads_episode_counts_where_episodes_end(tmp_path):
+    """One world taken over for its whole 4-step episode (ending at t = 3), then 2 steps of the
+    next one: the running counts of the unfinished episode must not enter the row."""
+    steps = np.arange(1, 7, dtype=np.float32)[:, None]  # (T=6, B=1)
+    running = np.where(steps <= 4, steps, steps - 4)
+    out = {
+        "done": np.array([0, 0, 0, 1, 0, 0], bool)[:, None],
+        "success": np.array([0, 0, 0, 1, 0, 0], bool)[:, None],
+        "reward": np.zeros((6, 1)),
+        "intervened": np.array([1, 1, 1, 1, 0, 0], bool)[:, None],
+        "diverged": np.zeros((6, 1), int),
+        "installer/intervened": np.array([1, 1, 1, 1, 0, 0], np.float32)[:, None],
+        "installer/episode/steps": running,
+        "installer/episode/takeover_s": np.array([0.1, 0.2, 0.3, 0.4, 0, 0])[:, None],
+    }
+    logger = RunLogger(tmp_path, quiet=True)
+    row = logger.log_collect(60, out, control_dt=0.1, stage="online")
+    assert row["train/episodes"] == 1 and row["train/success_rate"] == 1.0
+    assert row["installer/episode/steps"] == 4.0
+    assert row["installer/episode/takeover_s"] == pytest.approx(0.4)
+    assert row["installer/takeover_s"] == pytest.approx(0.4)  # the epoch's takeover time
+    assert row["installer/intervention_rate"] == pytest.approx(4 / 6)
+    out["done"][:] = False  # an epoch in which no episode ends has no episode statistics
+    row = logger.log_collect(120, out, control_dt=0.1, stage="online")
+    assert math.isnan(row["installer/episode/steps"])
+    assert row["installer/cumulative_takeover_s"] == pytest.approx(0.8)
+    logger.close()
 
 
 def _events(directory):
     """Every Event of every event file under `directory`, file by file in creation order."""
+    from tensorboardX.proto import event_pb2
+
     out = []
     for path in sorted(directory.glob("events.out.tfevents.*")):
         data, i, events = path.read_bytes(), 0, []
@@ -31,6 +66,7 @@ def _scalars(events):
     return {(v.tag, e.step): v.simple_value for e in events for v in e.summary.value}
 
 
+@needs_tb
 def test_tensorboard_events_hold_each_seeds_namespaced_scalars(tmp_path):
     logger = RunLogger(tmp_path, quiet=True, tensorboard=True)
     for step in (0, 100):
@@ -50,6 +86,7 @@ def test_tensorboard_events_hold_each_seeds_namespaced_scalars(tmp_path):
         assert not any(tag in ("actor/loss", "note", "step", "seed") for tag, _ in scalars)
 
 
+@needs_tb
 def test_a_resumed_tensorboard_log_purges_events_past_the_checkpoint(tmp_path):
     logger = RunLogger(tmp_path, quiet=True, tensorboard=True)
     logger.log(0, {"train/reward": 0.0}, "x")

@@ -26,14 +26,12 @@ Who drives a step is decided *before* it, from the observation the action is cho
 Metrics (all `installer/...`, per world (B,)): per step `intervened`, `takeover_start`,
 `fired/<predicate>` (on the observation acted on), `trigger/<predicate>` (started this segment),
 `hazard/<kind>` (of the step just taken: force or loaded tilt beyond the damage threshold, suction
-lost), `takeover_s` (cumulative takeover seconds this episode); and where `done`, the finished
+lost); and where `done` (elsewhere the running counts of the episode so far), the finished
 episode's `episode/steps`, `episode/intervention_rate`, `episode/takeover_s`,
 `episode/takeovers`, `episode/hazards`.
 """
 
 from __future__ import annotations
-
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -224,7 +222,6 @@ class ControlSharing:
             "installer/episode/takeovers": ep["takeovers"].astype(jnp.float32),
             "installer/episode/hazards": ep["hazards"].astype(jnp.float32),
         }
-        takeover_s = ep["intervened"] * dt
         ep = jax.tree.map(lambda v: jnp.where(ended, 0, v), ep)
 
         # who drives the next step (decided on the new observation)
@@ -264,7 +261,6 @@ class ControlSharing:
         metrics = {
             "installer/intervened": f32(drives),
             "installer/takeover_start": f32(started_prev),
-            "installer/takeover_s": takeover_s,
             **{f"installer/fired/{k}": f32(v) for k, v in fired_now.items()},
             **{
                 f"installer/trigger/{name}": f32(started_prev & (ss.trigger == i))
@@ -331,10 +327,3 @@ def next_chunk_action(
     index = jnp.where(replan, 0, queue.index)
     action = jnp.take_along_axis(actions, index[:, None, None], axis=1)[:, 0]
     return action, ChunkQueue(actions=actions, index=index + 1), replan
-
-
-def episode_summary(metrics: dict[str, Any], done: jax.Array) -> dict[str, jax.Array]:
-    """Means of the `installer/episode/...` metrics over the worlds that finished (scalars)."""
-    n = jnp.maximum(done.sum(), 1)
-    keys = [k for k in metrics if k.startswith("installer/episode/")]
-    return {k: jnp.sum(jnp.where(done, metrics[k], 0.0)) / n for k in keys}
