@@ -259,6 +259,11 @@ def build_config(values: dict[str, Any]) -> Config:
     )
     for name in ("env", "installer", "agent"):
         validate_tree(getattr(cfg, name), f"{name}.")
+    if cfg.env.obs_mode == "proprio":  # the env offers it (Gym wrapper); no actor consumes it
+        raise ConfigError(
+            "env.obs_mode: the agents act on 'state' or 'pixels'; 'proprio' (the 18-D vector "
+            "alone) is an observation of the env, not one the trainer learns from"
+        )
     if "horizon" in method and getattr(cfg.agent, "horizon", None) != method["horizon"]:
         raise ConfigError(f"agent.horizon must be {method['horizon']} for {train.method}")
     return cfg

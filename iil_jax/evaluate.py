@@ -511,8 +511,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=200, help="held-out episodes (default 200)")
     p.add_argument("--checkpoint-step", type=int, default=None, help="default: the latest")
     p.add_argument("--seed-index", type=int, default=None, help="one seed of a sweep")
-    p.add_argument("--pos-offset", default=None, metavar="X,Y,Z", help="pin the offset (mm)")
-    p.add_argument("--rot-offset", default=None, metavar="X,Y,Z", help="pin the rotation (deg)")
+    # argparse reads "-3,0,0" as an option: negative triples take "=", e.g. --rot-offset=-3,0,0
+    p.add_argument(
+        "--pos-offset",
+        default=None,
+        metavar="X,Y,Z",
+        help="pin the offset (mm); --pos-offset=-1,0,0",
+    )
+    p.add_argument(
+        "--rot-offset",
+        default=None,
+        metavar="X,Y,Z",
+        help="pin the rotation (deg); --rot-offset=-3,0,0",
+    )
     p.add_argument("--friction", type=float, default=None, help="pin mu on every buck surface")
     p.add_argument("--out", default=None, help="JSON (default: RUN_DIR/eval_<time>.json)")
     p.add_argument("--video", default=None, help="also write a rollout video (.gif or .mp4)")

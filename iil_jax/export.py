@@ -38,7 +38,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from iil_jax import config as config_lib
-from iil_jax import torch_policy
 from iil_jax.agents import FlowBCAgent, QCFQLAgent, SACAgent
 from iil_jax.envs.window_insertion import (
     ACTION_DIM,
@@ -401,7 +400,8 @@ def export_agent(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     weights = _write_weights(out_dir, state)
-    shutil.copyfile(torch_policy.__file__, out_dir / "policy.py")
+    # the Torch module file itself (importing it here would need torch even to export)
+    shutil.copyfile(Path(__file__).with_name("torch_policy.py"), out_dir / "policy.py")
     env = cfg.env
     spec = {
         "format": FORMAT,

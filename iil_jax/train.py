@@ -130,7 +130,8 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
         keys = ("obs", "action", "reward", "terminated", "truncated", "next_obs")
         trans = {k: rec[k] for k in keys}
         trans["intervened"] = jnp.zeros_like(rec["terminated"])  # demos are not takeovers
-        offline, keep = replay.from_episodes(trans, cfg.train.num_demos)
+        # a diverged demo world's last step is never bootstrapped from, as online
+        offline, keep = replay.from_episodes(trans, cfg.train.num_demos, ~rec["diverged"])
         ended = keep & ((rec["terminated"] > 0) | (rec["truncated"] > 0))
         stats = {
             "train/demo_episodes_seated": jnp.sum(keep & (rec["success"] > 0)),

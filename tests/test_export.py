@@ -239,6 +239,13 @@ def test_torch_save_weights_without_safetensors(qc_state, monkeypatch, tmp_path)
     assert not (tmp_path / "policy.safetensors").exists()
 
 
+def test_the_exporter_imports_without_torch():
+    """Torch is an optional extra: without it an export still writes, unverified."""
+    code = "import sys; sys.modules['torch'] = None; import iil_jax.export"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+
+
 ROUND_TRIP = textwrap.dedent(
     """
     import json, sys

@@ -348,3 +348,26 @@ def test_from_episodes_keeps_the_first_episodes_round_robin(num_envs, num_episod
     assert boot.any()
     for t, e in nxt[:, :2]:
         assert (int(t), int(e)) in set(want) or (t % 1 == 0.5 and (int(t), int(e)) in set(want))
+
+
+def test_from_episodes_never_bootstraps_from_a_diverged_demo_end():
+    """Stage I passes ``next_valid = ~diverged``: a kept episode that ended by diverging writes
+    no final frame, so every chunk reaching that end has next_valid = 0."""
+    history = make_history(2, 40, seed=5, p_term=0.0, p_trunc=0.1)
+    done = history["truncated"]
+    t_end = int(np.argmax(done[:, 0]))  # env 0's first episode diverged at its last step
+    next_valid = np.ones_like(done)
+    next_valid[t_end, 0] = False
+    buffer, _ = replay.from_episodes(jax.tree.map(jnp.asarray, history), 4, next_valid)
+    h = 3
+    batch = replay.sample_chunks(buffer, jax.random.key(0), 2048, h, 0.9)
+    start = np.asarray(batch["observations"]["state"])
+    reaches = (start[:, 1] == 0) & (start[:, 2] == 0) & (start[:, 0] > t_end - h)
+    assert reaches.any() and (np.asarray(batch["next_valid"])[reaches] == 0).all()
+    boot = np.asarray(batch["bootstrap"]) > 0
+    nxt = np.asarray(batch["next_observations"]["state"])[boot]
+    assert boot.any() and not ((nxt[:, 0] == t_end + 0.5) & (nxt[:, 1] == 0)).any()
+    # the same episodes without the mark bootstrap from that end's final frame
+    plain, _ = replay.from_episodes(jax.tree.map(jnp.asarray, history), 4)
+    batch = replay.sample_chunks(plain, jax.random.key(0), 2048, h, 0.9)
+    assert (np.asarray(batch["next_valid"])[reaches] == 1).all()

@@ -46,6 +46,7 @@ TINY = [
         ("nonsense=1", "nonsense"),
         ("train=5", "train"),
         ("agent=foo", "agent"),
+        ("env.obs_mode=proprio", "env.obs_mode"),
     ],
 )
 def test_bad_configs_are_rejected_naming_the_key(override, key):

@@ -188,17 +188,24 @@ def insert(
     )
 
 
-def insert_sequence(buffer: ReplayBuffer, transitions: Transition) -> ReplayBuffer:
-    """Insert ``T`` lockstep steps at once (leaves ``[T, B, ...]``), e.g. a batch of demos."""
+def insert_sequence(
+    buffer: ReplayBuffer, transitions: Transition, next_valid: jax.Array | None = None
+) -> ReplayBuffer:
+    """Insert ``T`` lockstep steps at once (leaves ``[T, B, ...]``), e.g. a batch of demos;
+    ``next_valid bool[T, B]`` as in `insert`."""
+    if next_valid is None:
+        next_valid = jnp.ones(transitions["terminated"].shape, bool)
 
-    def body(buf: ReplayBuffer, step: Transition) -> tuple[ReplayBuffer, None]:
-        return insert(buf, step), None
+    def body(buf: ReplayBuffer, step: tuple[Transition, jax.Array]) -> tuple[ReplayBuffer, None]:
+        return insert(buf, *step), None
 
-    buffer, _ = jax.lax.scan(body, buffer, transitions)
+    buffer, _ = jax.lax.scan(body, buffer, (transitions, next_valid))
     return buffer
 
 
-def from_episodes(transitions: Transition, num_episodes: int) -> tuple[ReplayBuffer, jax.Array]:
+def from_episodes(
+    transitions: Transition, num_episodes: int, next_valid: jax.Array | None = None
+) -> tuple[ReplayBuffer, jax.Array]:
     """A static buffer holding the first ``num_episodes`` episodes of lockstep records (leaves
     ``[T, B, ...]``, with ``next_obs``), dealt round-robin over envs: each env's first episode,
     then each env's second, ... (so ``B`` demo worlds give ``num_episodes`` demonstrations, not
@@ -207,7 +214,8 @@ def from_episodes(transitions: Transition, num_episodes: int) -> tuple[ReplayBuf
     The buffer has one env column holding the episodes one after another (env 0's in time
     order, then env 1's, ...), and its size is the number of steps kept: the rest of the
     records fill the rows behind it, never sampled, with their episode ends cleared so that
-    they write no final frames. Returns (buffer, keep ``bool[T, B]``: the steps it holds).
+    they write no final frames. ``next_valid bool[T, B]`` as in `insert` (a diverged demo
+    world's last step). Returns (buffer, keep ``bool[T, B]``: the steps it holds).
     """
     done = (transitions["terminated"] > 0) | (transitions["truncated"] > 0)  # [T, B]
     t, b = done.shape
@@ -223,7 +231,9 @@ def from_episodes(transitions: Transition, num_episodes: int) -> tuple[ReplayBuf
     for name in ("terminated", "truncated"):
         flat[name] = jnp.where(kept[:, None], flat[name], jnp.zeros_like(flat[name]))
     buffer = init(jax.tree.map(lambda x: x[0], flat), t * b, final_capacity=num_episodes)
-    buffer = insert_sequence(buffer, flat)
+    if next_valid is not None:
+        next_valid = stream(next_valid)
+    buffer = insert_sequence(buffer, flat, next_valid)
     size = jnp.sum(keep).astype(jnp.int32)
     return buffer.replace(ptr=size % buffer.rows, size=size), keep
 

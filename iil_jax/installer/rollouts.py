@@ -84,7 +84,8 @@ def expert_step(
 ) -> tuple[ExpertCarry, dict[str, Any]]:
     """One lockstep step of all worlds under the expert. Returns the next carry and the
     transition record: obs (the observation acted on), action (B, 7), reward, terminated,
-    truncated, done, success (B,), next_obs (the step's last observation, before any reset),
+    truncated, done, success, diverged (B,), next_obs (the step's last observation, before any
+    reset),
     phase (B,) the expert phase that chose the action, recovery_start (B,) bool, pivot_dir (B,)."""
     cfg, geom = installer.cfg, installer.geom
     keys, key_act, key_init = split_keys(carry.keys, 3)
@@ -102,6 +103,7 @@ def expert_step(
         "truncated": nxt.info["truncated"] > 0,
         "done": ended,
         "success": nxt.info["success"] > 0,
+        "diverged": nxt.info["diverged"] > 0,
         "next_obs": nxt.info["terminal_obs"],
         "phase": memory.phase,
         "recovery_start": (memory.phase == RETRACT) & (memory.phase_steps == 0),
