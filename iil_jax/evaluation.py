@@ -13,7 +13,9 @@ insertion depth: 0 at the buck's front face, the jamb depth, 60 mm, at the seat)
     mid_depth_jam       stuck between `ENTRY_BAND` and the seat band
     entry_wedging       stuck at the entry, less than `ENTRY_BAND` deep, or pressed against the
                         buck's face (contact force above `CONTACT_N`) without entering
-    timeout             never engaged the buck at all within the horizon
+    timeout             ended the horizon outside the buck and not touching it (an episode
+                        that jammed and backed out again counts here; `peak_force` and the
+                        hazard counts tell such episodes apart)
 """
 
 from __future__ import annotations

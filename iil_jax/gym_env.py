@@ -49,7 +49,10 @@ def _as_initial_condition(init: InitialCondition | Mapping[str, Any]) -> Initial
             f"options['init']: unknown keys {sorted(unknown)}; valid: pos_offset (m, 3), "
             "rot_offset_deg (deg, 3), friction (scalar or one per buck surface)"
         )
-    return InitialCondition.make(**init)
+    try:
+        return InitialCondition.make(**init)
+    except ValueError as e:
+        raise ValueError(f"options['init']: {e}") from e
 
 
 class WindowInsertionGymEnv(gymnasium.Env):

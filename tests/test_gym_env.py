@@ -54,6 +54,10 @@ def test_seeds_and_pinned_starts(gym_env):
     pinned_b, _ = gym_env.reset(seed=2, options={"init": InitialCondition.make(**init)})
     np.testing.assert_allclose(pinned_a["state"], pinned_b["state"], atol=1e-6)
     assert not np.allclose(pinned_a["state"], first["state"], atol=1e-4)
+    with pytest.raises(ValueError, match=r"options\['init'\]: rot_offset_deg: expected 3"):
+        gym_env.reset(options={"init": {"rot_offset_deg": (0.0, 3.0)}})
+    with pytest.raises(ValueError, match="friction: expected one value or 5"):
+        InitialCondition.make(friction=(0.5, 0.6))
 
 
 def test_truncates_at_the_horizon_without_terminating(gym_env):

@@ -135,12 +135,23 @@ class InitialCondition:
 
     @classmethod
     def make(cls, pos_offset=(0.0, 0.0, 0.0), rot_offset_deg=(0.0, 0.0, 0.0), friction=0.6):
-        fr = np.broadcast_to(np.asarray(friction, np.float32), (len(scene.BUCK_SURFACES),))
-        return cls(
-            pos_offset=jnp.asarray(pos_offset, jnp.float32),
-            rot_offset_deg=jnp.asarray(rot_offset_deg, jnp.float32),
-            friction=jnp.asarray(fr),
-        )
+        """From host values; a wrong shape is an error naming the field (not one inside jit)."""
+        n = len(scene.BUCK_SURFACES)
+        values = {
+            "pos_offset": np.asarray(pos_offset, np.float32),
+            "rot_offset_deg": np.asarray(rot_offset_deg, np.float32),
+            "friction": np.asarray(friction, np.float32),
+        }
+        for name in ("pos_offset", "rot_offset_deg"):
+            if values[name].shape != (3,):
+                raise ValueError(f"{name}: expected 3 values, got shape {values[name].shape}")
+        if values["friction"].shape not in ((), (n,)):
+            raise ValueError(
+                f"friction: expected one value or {n} (per buck surface), got shape "
+                f"{values['friction'].shape}"
+            )
+        values["friction"] = np.broadcast_to(values["friction"], (n,))
+        return cls(**{k: jnp.asarray(v) for k, v in values.items()})
 
 
 @struct.dataclass

@@ -275,7 +275,7 @@ def expert_policy(
     gain = cfg.align_gain
     axis_vec = jax.nn.one_hot(mem.pivot_axis, 3)
     to = lambda target, limit: jnp.clip(gain * (target - depth), -limit, limit)
-    # align: square up where it is (a 5 deg panel sweeps 22 mm of the 30 mm staging gap), then
+    # align: square up where it is (a 5 deg panel sweeps 22 mm of the 50 mm staging gap), then
     # close in to the standoff once the corners cannot reach the buck on the way
     aim_pos, aim_rot = mem.aim_pos, mem.aim_rot
     tilt = P.tilt_deg(cues.rot_err - aim_rot)

@@ -484,7 +484,8 @@ def hazards(
 
     excess_force: a buck surface pushed beyond `damage_force`; excess_wedge: inside the opening,
     loaded beyond `wedge_force` and misaligned beyond `damage_wedge_deg`; suction_lost: the cup
-    held the panel before the step (`was_attached`) and does not after it."""
+    held the panel before the step (`was_attached`) and does not after it, whether the policy
+    let go (g <= 0) or the panel tore off (slip beyond the env's limit): either drops it."""
     force = metrics["env/max_contact_force"]
     inside = metrics["env/insertion_depth"] > 0.0
     tilted = metrics["env/angular_error_deg"] > cfg.damage_wedge_deg

@@ -22,6 +22,7 @@ from iil_jax.envs.wrappers import BatchEnv, resolve_batch_mode
 from iil_jax.installer import predicates as P
 from iil_jax.installer.expert import (
     PHASES,
+    PIVOT,
     RETRACT,
     ExpertMemory,
     Installer,
@@ -86,7 +87,8 @@ def expert_step(
     transition record: obs (the observation acted on), action (B, 7), reward, terminated,
     truncated, done, success, diverged (B,), next_obs (the step's last observation, before any
     reset),
-    phase (B,) the expert phase that chose the action, recovery_start (B,) bool, pivot_dir (B,)."""
+    phase (B,) the expert phase that chose the action, recovery_start and pivot_start (B,) bool,
+    pivot_dir (B,)."""
     cfg, geom = installer.cfg, installer.geom
     keys, key_act, key_init = split_keys(carry.keys, 3)
     cues = P.observe_batch(installer.env, carry.state, installer.env.cfg.batch_mode)
@@ -107,6 +109,8 @@ def expert_step(
         "next_obs": nxt.info["terminal_obs"],
         "phase": memory.phase,
         "recovery_start": (memory.phase == RETRACT) & (memory.phase_steps == 0),
+        # a recovery whose retraction ends the expert's tries squares up instead of pivoting
+        "pivot_start": (memory.phase == PIVOT) & (memory.phase_steps == 0),
         "pivot_dir": memory.pivot_dir,
         "max_contact_force": nxt.metrics["env/max_contact_force"],
     }
@@ -157,7 +161,7 @@ def evaluate_expert(
         c, rec = expert_step(installer, batch_env, c)
         live = ~st["finished"]
         i32 = lambda b: (b & live).astype(jnp.int32)
-        start = rec["recovery_start"]
+        start, pivot = rec["recovery_start"], rec["pivot_start"]
         st = {
             "finished": st["finished"] | rec["done"],
             "success": st["success"] | (rec["success"] & live),
@@ -166,8 +170,8 @@ def evaluate_expert(
             "diverged": st["diverged"] | ((c.state.info["diverged"] > 0) & live),
             "steps": st["steps"] + live.astype(jnp.int32),
             "recoveries": st["recoveries"] + i32(start),
-            "pivots_left": st["pivots_left"] + i32(start & (rec["pivot_dir"] > 0)),
-            "pivots_right": st["pivots_right"] + i32(start & (rec["pivot_dir"] < 0)),
+            "pivots_left": st["pivots_left"] + i32(pivot & (rec["pivot_dir"] > 0)),
+            "pivots_right": st["pivots_right"] + i32(pivot & (rec["pivot_dir"] < 0)),
             "peak_force": jnp.where(
                 live, jnp.maximum(st["peak_force"], rec["max_contact_force"]), st["peak_force"]
             ),
