@@ -167,6 +167,33 @@ def test_both_pivot_sides_work(installer, act, jit_env, wedged):
     assert pivot_yaw[1.0] - pivot_yaw[-1.0] > installer.cfg.pivot_deg
 
 
+def test_slow_steady_progress_in_contact_is_not_a_stall(installer):
+    """A push gaining 0.4 mm per step under 50 N gains 0.5 mm every two steps: progress, not a
+    stall (the reference depth moves only when progress is counted). One that gains nothing is
+    backed off after `expert_stall_steps`."""
+    geom, cfg = installer.geom, installer.cfg
+    decide = jax.jit(lambda c, k, m: E.expert_policy(cfg, geom, c, k, m))
+
+    def cues(depth):
+        return P.Cues(
+            tcp_pos=jnp.zeros(3), suction=jnp.ones(()),
+            pos_err=jnp.array([depth - geom.full_depth, 0.0, 0.0]), rot_err=jnp.zeros(3),
+            lin_vel=jnp.zeros(3), ang_vel=jnp.zeros(3), slip=jnp.zeros(3), slip_rot=jnp.zeros(3),
+            surface_force=jnp.array([25.0, 25.0, 0.0, 0.0, 0.0]),
+        )  # fmt: skip
+
+    for gain, stalls in ((4e-4, False), (0.0, True)):
+        depth = 0.02  # 20 mm in: entered, short of the seat zone
+        mem = E.init_memory(cfg, geom, cues(depth), jax.random.key(0))
+        mem = mem.replace(phase=jnp.int32(E.INSERT))
+        phases = []
+        for t in range(3 * cfg.expert_stall_steps):
+            depth += gain
+            _, mem = decide(cues(depth), jax.random.key(t), mem)
+            phases.append(int(mem.phase))
+        assert (E.RETRACT in phases) == stalls, [E.PHASES[p] for p in phases]
+
+
 def test_aim_errors_are_drawn_within_bounds(installer):
     cfg = dataclasses.replace(installer.cfg, **HUMAN_AIM)
     c = P.cues_from_state_obs(jnp.zeros(41))

@@ -73,8 +73,9 @@ class Installer:
 class ExpertMemory:
     """The expert's carried phase and memory for one world (all scalars).
 
-    phase: index into PHASES; phase_steps: steps spent in it; best_depth (m): deepest point of
-    the current push; since_progress: steps since best_depth last grew; pivot_dir: +1 (left,
+    phase: index into PHASES; phase_steps: steps spent in it; best_depth (m): depth of the
+    current push's last counted progress (`PROGRESS` deeper than the one before);
+    since_progress: steps since then; pivot_dir: +1 (left,
     +rotation) or -1 (right) of the current recovery; pivot_axis: 0 roll, 1 pitch, 2 yaw;
     retract_to (m): depth the retraction aims for; recoveries: recoveries this episode;
     aim_pos (3,) m and aim_rot (3,) rad: the pose the expert believes is square (its aim error).
@@ -206,8 +207,10 @@ def expert_policy(
     phase, steps = mem.phase, mem.phase_steps
 
     # progress bookkeeping of the current push (insert/seat/wiggle)
+    # the reference moves only when progress is counted, so 0.5 mm gained over several steps
+    # is progress too (not only 0.5 mm within one step)
     gained = depth > mem.best_depth + PROGRESS
-    best_depth = jnp.maximum(mem.best_depth, depth)
+    best_depth = jnp.where(gained, depth, mem.best_depth)
     since = jnp.where(gained, 0, mem.since_progress + 1)
     short = depth < full - 1e-3
     # stalled against the buck, or stuck without pushing (off square and not coming back, e.g.
