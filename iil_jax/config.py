@@ -143,10 +143,14 @@ def validate_tree(cfg: Any, path: str = "") -> None:
             cfg.validate()
         except ValueError as e:
             msg = str(e)
-            # sections name their own fields; give the full dotted key unless already there
-            names = {f.name for f in dataclasses.fields(cfg)}
-            if path and msg.split("=")[0].split(" ")[0].split(":")[0] in names:
+            # sections name their own fields ("dtype ...") or themselves ("encoder.dtype ...");
+            # give the full dotted key unless already there
+            head = msg.split("=")[0].split(" ")[0].split(":")[0].split(".")[0]
+            parts = path.rstrip(".").split(".") if path else []
+            if head in {f.name for f in dataclasses.fields(cfg)}:
                 msg = path + msg
+            elif parts and head == parts[-1]:
+                msg = "".join(f"{p}." for p in parts[:-1]) + msg
             raise ConfigError(msg) from e
 
 
@@ -270,6 +274,6 @@ def build_config(values: dict[str, Any]) -> Config:
 
 
 def load_config(path: str | Path | None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
-    """configs/<method>.yaml (or the embedded default when None) plus KEY=VALUE overrides."""
+    """configs/<method>.yaml (or the schema's defaults when None) plus KEY=VALUE overrides."""
     values = load_yaml(path) if path is not None else {}
     return build_config(merge(values, parse_overrides(list(overrides))))

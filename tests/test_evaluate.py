@@ -162,7 +162,15 @@ def test_a_sweep_evaluates_every_seed_or_the_one_asked_for(runs, tmp_path):
     a, b = (s["per_episode"]["start"] for s in r["per_seed"])
     assert a == b
     assert _cli(runs["sweep"], "--seed-index", "1", "--out", out) == 0
-    assert json.loads(out.read_text())["seeds"] == [4]
+    one = json.loads(out.read_text())
+    assert one["seeds"] == [4]
+    # and it is seed 4's agent that acted: its episodes are the sweep's second seed's
+    first, second = r["per_seed"]
+    (chosen,) = one["per_seed"]
+    depth = lambda s: s["final_depth_mm_mean"]  # continuous: where the episodes ended
+    assert abs(depth(first) - depth(second)) > 1e-2  # the two seeds act differently
+    assert depth(chosen) == pytest.approx(depth(second), abs=1e-3)
+    assert chosen["per_episode"]["outcome"] == second["per_episode"]["outcome"]
 
 
 def test_unusable_checkpoints_and_arguments_exit_2_with_the_reason(runs, tmp_path, capsys):

@@ -327,13 +327,20 @@ def test_pixel_agent_with_a_state_config(qc_pixels, tmp_path):
         export.export_agent(state_cfg, agent, tmp_path)
 
 
-def test_seed_sweep_needs_a_seed_index(qc_state, tmp_path):
+def test_seed_sweep_needs_a_seed_index_and_exports_that_seed(qc_state, tmp_path):
     cfg, agent, _ = qc_state
-    sweep = jax.tree.map(lambda x: jnp.stack([x, x]), agent)
+    other = perturbed(agent, 7)  # a second seed with different parameters
+    sweep = jax.tree.map(lambda a, b: jnp.stack([a, b]), agent, other)
     with pytest.raises(export.ExportError, match="sweep of 2 seeds"):
         export.export_agent(cfg, sweep, tmp_path, verify=False)
     export.export_agent(cfg, sweep, tmp_path, seed_index=1, verify=False)
     assert json.loads((tmp_path / "policy.json").read_text())["seed_index"] == 1
+    obs, obs_t = obs_pair(STATE_SPEC, batch=4)
+    noise = jax_noise(jax.random.key(3), (4, agent.chunk_dim))
+    with torch.no_grad():
+        got = export.load_exported(tmp_path)(obs_t, noise)
+    assert max_diff(got, export.jax_actions(other, "actor", obs, noise.numpy())) < TOL
+    assert max_diff(got, export.jax_actions(agent, "actor", obs, noise.numpy())) > 1e-3
 
 
 def test_cli_reports_a_checkpoint_error_with_exit_code_2(monkeypatch, capsys, qc_state, tmp_path):

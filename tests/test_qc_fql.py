@@ -201,15 +201,21 @@ def test_one_step_td_ablation_and_normalised_q(buffer_and_history):
     buffer, _ = buffer_and_history
     batch = sample(buffer, jax.random.key(0), 16, 1)
     config = tiny_config(horizon=1, normalize_q_loss=True, q_agg="min")
-    agent = QCFQLAgent.create(jax.random.key(1), batch["observations"], ACT_DIM, config)
-    agent, info = jax.jit(lambda a, b: a.update(b))(agent, batch)
+    before = QCFQLAgent.create(jax.random.key(1), batch["observations"], ACT_DIM, config)
+    agent, info = jax.jit(lambda a, b: a.update(b))(before, batch)
     assert agent.sample_actions(batch["observations"], jax.random.key(2)).shape == (16, ACT_DIM)
-    # -Q / mean|Q|: bounded by 1 in magnitude whatever the scale of the rewards.
-    np.testing.assert_allclose(
-        info["actor/q_loss"], -info["actor/q_mean"] * info["actor/q_scale"], rtol=1e-5
-    )
-    assert abs(float(info["actor/q_loss"])) <= 1.0 + 1e-6
-    assert float(info["actor/q_scale"]) != 1.0
+    # -Q / mean|Q| against Q recomputed here for the student's chunk on the same noise (the
+    # update's keys: rng -> (aug, loss), loss -> (flow, distill, next))
+    params, obs = before.params, batch["observations"]
+    key_distill = jax.random.split(jax.random.split(before.rng, 3)[2], 3)[1]
+    z = jax.random.normal(key_distill, batch["actions"].shape)
+    chunk = jnp.clip(before.actor_net.apply({"params": params["actor"]}, obs, z), -1.0, 1.0)
+    feats = before.critic_net.apply({"params": params["critic"]}, obs, method="encode")
+    q = before.critic_net.apply({"params": params["critic"]}, feats, chunk, method="heads")
+    q = np.asarray(q).mean(axis=0)
+    np.testing.assert_allclose(info["actor/q_scale"], 1.0 / np.abs(q).mean(), rtol=1e-4)
+    np.testing.assert_allclose(info["actor/q_loss"], -q.mean() / np.abs(q).mean(), rtol=1e-4)
+    assert abs(float(info["actor/q_scale"]) - 1.0) > 1e-3  # the check above is not trivial
 
 
 def test_rejects_batches_of_another_horizon(buffer_and_history):

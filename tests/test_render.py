@@ -320,7 +320,7 @@ def test_pixels_env_reset_and_step_shapes(pixel_env):
     for cam in ("wrist", "side"):
         img = np.asarray(state.obs[cam])
         assert img.std() > 5  # a picture, not a blank
-        assert not np.array_equal(img[0], img[1]) or cam == "wrist"  # random starts differ
+        assert not np.array_equal(img[0], img[1])  # random starts differ
     action = jnp.zeros((2, 7)).at[:, 6].set(1.0)
     nxt = jax.eval_shape(pixel_env.step, state, action)
     _check_obs(pixel_env.env, nxt.obs)

@@ -213,7 +213,8 @@ def test_uint8_images_stored_once():
 def test_sample_mixed_half_and_half():
     history = make_history(2, 10, seed=3)
     offline = fill(history, 2 * 16)
-    online_history = jax.tree.map(lambda x: -x if x.dtype == np.float32 else x, history)
+    # online floats all <= -1, offline ones >= 0: every row tells which half it came from
+    online_history = jax.tree.map(lambda x: -x - 1 if x.dtype == np.float32 else x, history)
     online = fill(online_history, 2 * 16)
     # the online history has takeovers; leave them out of the offline half here
     mixed = jax.jit(replay.sample_mixed, static_argnums=(3, 4, 5, 6))
@@ -222,9 +223,12 @@ def test_sample_mixed_half_and_half():
     time_col = np.asarray(batch["observations"]["state"])[:, 0]
     assert batch["actions"].shape == (10, 6)
     assert np.all(time_col[:5] >= 0) and np.all(env_col[:5] >= 0)
-    assert np.all(time_col[5:] <= 0) and np.all(env_col[5:] <= 0)
+    assert np.all(time_col[5:] <= -1) and np.all(env_col[5:] <= -1)
     # Odd sizes: the online half takes the extra sample.
-    assert mixed(offline, online, jax.random.key(1), 7, 3, 0.99, False)["valid"].shape == (7, 3)
+    odd = mixed(offline, online, jax.random.key(1), 7, 3, 0.99, False)
+    assert odd["valid"].shape == (7, 3)
+    time_col = np.asarray(odd["observations"]["state"])[:, 0]
+    assert np.all(time_col[:3] >= 0) and np.all(time_col[3:] <= -1)
 
 
 def test_empty_buffer_samples_are_invalid():
@@ -346,8 +350,14 @@ def test_from_episodes_keeps_the_first_episodes_round_robin(num_envs, num_episod
     boot = np.asarray(batch["bootstrap"]) > 0
     nxt = np.asarray(batch["next_observations"]["state"])[boot]
     assert boot.any()
+    kept = set(want)
     for t, e in nxt[:, :2]:
-        assert (int(t), int(e)) in set(want) or (t % 1 == 0.5 and (int(t), int(e)) in set(want))
+        if t % 1 == 0.5:  # a final frame: of a kept episode's end
+            assert (int(t), int(e)) in kept and done[int(t), int(e)]
+        else:
+            assert (int(t), int(e)) in kept
+    # never across the seam between two kept episodes: same world, same episode as the start
+    np.testing.assert_array_equal(nxt[:, 1:], starts[boot][:, 1:])
 
 
 def test_from_episodes_never_bootstraps_from_a_diverged_demo_end():

@@ -47,6 +47,7 @@ TINY = [
         ("train=5", "train"),
         ("agent=foo", "agent"),
         ("env.obs_mode=proprio", "env.obs_mode"),
+        ("agent.encoder.dtype=float16", "agent.encoder.dtype"),
     ],
 )
 def test_bad_configs_are_rejected_naming_the_key(override, key):
