@@ -264,7 +264,9 @@ def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method
     assert expected <= stages
     for r in rows:
         for k, v in r.items():
-            if isinstance(v, float) and k not in ("train/success_rate", "eval/time_to_seat_s"):
+            # NaN only where nothing was there to measure: no episode ended, none seated
+            undefined = k in ("train/success_rate", "eval/time_to_seat_s")
+            if isinstance(v, float) and not (undefined or k.startswith("installer/episode/")):
                 assert math.isfinite(v), (k, r["stage"])
     final = json.loads((run_dir / "final_eval.json").read_text())
     assert 0.0 <= final["eval/success_rate"] <= 1.0
