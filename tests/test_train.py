@@ -134,6 +134,16 @@ def _assert_rows_equal(a, b, rtol=0.0, atol=0.0, learner_rtol=None):
                 assert ra[k] == rb[k], (k, ra["stage"])
 
 
+def assert_rows_finite(rows):
+    """Every float of every metrics row is finite, except where there was nothing to measure
+    (NaN): no episode ended in the epoch, or none seated."""
+    for r in rows:
+        for k, v in r.items():
+            undefined = k in ("train/success_rate", "eval/time_to_seat_s")
+            if isinstance(v, float) and not (undefined or k.startswith("installer/episode/")):
+                assert math.isfinite(v), (k, r["stage"])
+
+
 def _tiny_config(tmp_path, *extra):
     return config_lib.load_config(
         train.DEFAULT_CONFIG,
@@ -262,12 +272,7 @@ def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method
     if method != "hil_serl":  # SAC has no BC stage
         expected.add("bc")
     assert expected <= stages
-    for r in rows:
-        for k, v in r.items():
-            # NaN only where nothing was there to measure: no episode ended, none seated
-            undefined = k in ("train/success_rate", "eval/time_to_seat_s")
-            if isinstance(v, float) and not (undefined or k.startswith("installer/episode/")):
-                assert math.isfinite(v), (k, r["stage"])
+    assert_rows_finite(rows)
     final = json.loads((run_dir / "final_eval.json").read_text())
     assert 0.0 <= final["eval/success_rate"] <= 1.0
     assert (

@@ -13,7 +13,7 @@ from iil_jax import checkpoint
 from iil_jax import config as config_lib
 from iil_jax.data import replay
 from iil_jax.envs.window_insertion import IMAGE_SHAPE
-from tests.test_train import run_main
+from tests.test_train import assert_rows_finite, run_main
 
 BC_STEPS, UPDATES = 4, 2
 TINY_PIXELS = [
@@ -74,10 +74,7 @@ def test_tiny_pixel_run_of_the_full_method_writes_every_output(tmp_path):
     assert saved["env"]["obs_mode"] == "pixels" and saved["agent"]["augment_pad"] == 4
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert {"demos", "bc", "after_bc", "warmup", "online", "final"} <= {r["stage"] for r in rows}
-    for r in rows:
-        for k, v in r.items():
-            if isinstance(v, float) and k not in ("train/success_rate", "eval/time_to_seat_s"):
-                assert math.isfinite(v), (k, r["stage"])
+    assert_rows_finite(rows)
     (online,) = [r for r in rows if r["stage"] == "online"]
     assert online["train/gradient_steps"] == BC_STEPS + UPDATES
     assert math.isfinite(online["critic/loss"]) and math.isfinite(online["actor/flow_loss"])
