@@ -26,14 +26,19 @@ def _field_types(cls: type) -> dict[str, Any]:
     return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
 
 
+def _section(value: Any, path: str) -> dict[str, Any]:
+    """A section's mapping (a copy); None, a section whose keys are all commented out, is empty."""
+    value = {} if value is None else value
+    if not isinstance(value, dict):
+        raise ConfigError(f"{path}: expected a mapping, got {value!r}")
+    return dict(value)
+
+
 def _coerce(value: Any, tp: Any, path: str) -> Any:
     """Checks `value` against annotation `tp` (int may stand for float; lists become tuples)."""
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):
-        value = {} if value is None else value  # a section whose keys are all commented out
-        if not isinstance(value, dict):
-            raise ConfigError(f"{path}: expected a mapping, got {value!r}")
-        return from_dict(tp, value, path)
+        return from_dict(tp, _section(value, path), path)
     if origin in (typing.Union, types.UnionType):
         errors = []
         for option in typing.get_args(tp):
@@ -241,13 +246,7 @@ def build_config(values: dict[str, Any]) -> Config:
     unknown = sorted(set(values) - set(names))
     if unknown:
         raise ConfigError(f"unknown key {unknown[0]} (valid: agent, env, installer, train)")
-    sections = {}
-    for name in names:
-        section = values.get(name)
-        section = {} if section is None else section  # all its keys commented out
-        if not isinstance(section, dict):
-            raise ConfigError(f"{name}: expected a section of keys, got {section!r}")
-        sections[name] = dict(section)
+    sections = {name: _section(values.get(name), name) for name in names}
     train = from_dict(TrainConfig, sections["train"], "train")
     validate_tree(train, "train.")
     method = METHODS[train.method]

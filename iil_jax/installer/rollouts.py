@@ -86,9 +86,8 @@ def expert_step(
     """One lockstep step of all worlds under the expert. Returns the next carry and the
     transition record: obs (the observation acted on), action (B, 7), reward, terminated,
     truncated, done, success, diverged (B,), next_obs (the step's last observation, before any
-    reset),
-    phase (B,) the expert phase that chose the action, recovery_start and pivot_start (B,) bool,
-    pivot_dir (B,)."""
+    reset), phase (B,) the expert phase that chose the action, recovery_start and pivot_start
+    (B,) bool, pivot_dir (B,)."""
     cfg, geom = installer.cfg, installer.geom
     keys, key_act, key_init = split_keys(carry.keys, 3)
     cues = P.observe_batch(installer.env, carry.state, installer.env.cfg.batch_mode)
