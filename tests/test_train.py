@@ -138,9 +138,12 @@ def assert_rows_finite(rows):
     """Every float of every metrics row is finite, except where there was nothing to measure
     (NaN): no episode ended in the epoch, or none seated."""
     for r in rows:
+        no_ends = r.get("train/episodes") == 0
         for k, v in r.items():
-            undefined = k in ("train/success_rate", "eval/time_to_seat_s")
-            if isinstance(v, float) and not (undefined or k.startswith("installer/episode/")):
+            undefined = k in ("train/success_rate", "eval/time_to_seat_s") or (
+                no_ends and k.startswith("installer/episode/")
+            )
+            if isinstance(v, float) and not undefined:
                 assert math.isfinite(v), (k, r["stage"])
 
 
