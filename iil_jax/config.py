@@ -186,12 +186,18 @@ class TrainConfig:
     demo_aim: str = "human"  # Stage I expert's aim: "human" (jams and recoveries, multimodal,
     # as the paper's installer) or "perfect" (installer.aim_* as configured)
     bc_steps: int = 2000  # Stage I: behaviour-cloning updates on the demonstrations
-    warmup_steps: int = 2000  # Stage II: env steps (all worlds) that fill the buffer, no update
+    warmup_steps: int = 2000  # Stage II: env steps (all worlds) that fill the buffer, run as
+    # ceil(warmup_steps / num_envs) control steps of every world (epochs of steps_per_epoch,
+    # the last one cut short)
+    warmup_updates: str = "none"  # Stage II updates: "none" (the paper's non-updating warm-up)
+    # or "critic" (critic-only updates, updates_per_epoch per epoch, the policy frozen)
     online_steps: int = 100_000  # Stage III: env steps (all worlds) of online learning
     steps_per_epoch: int = 20  # control steps per world in one jitted collection epoch
     updates_per_epoch: int = 20  # gradient updates after each epoch (UTD = this / num_envs*steps)
     buffer_capacity: int = 200_000  # online transitions kept (all worlds together)
-    interventions_offline: bool = True  # takeovers also feed the offline (demo) half of batches
+    interventions_offline: bool = False  # False (the paper): takeovers go to the online buffer
+    # and the offline half of every batch is the demonstrations. True (HIL-SERL-style): the
+    # offline half is drawn uniformly over demonstrations plus takeovers
     eval_every: int = 10  # epochs between evaluations (0: only at the end)
     eval_episodes: int = 32  # held-out episodes per evaluation
     eval_seed: int = 1_000_003  # evaluation key, distinct from every training key
@@ -208,6 +214,8 @@ class TrainConfig:
             raise ValueError(f"method={self.method!r}; allowed: {', '.join(METHODS)}")
         if self.demo_aim not in ("human", "perfect"):
             raise ValueError(f"demo_aim={self.demo_aim!r}; allowed: human, perfect")
+        if self.warmup_updates not in ("none", "critic"):
+            raise ValueError(f"warmup_updates={self.warmup_updates!r}; allowed: none, critic")
         positive = ("num_demos", "steps_per_epoch", "buffer_capacity", "eval_episodes")
         for key in positive:
             if getattr(self, key) < 1:

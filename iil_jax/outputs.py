@@ -132,20 +132,30 @@ class RunLogger:
         extra: dict[str, Any] | None = None,
         seed: int = 0,
     ) -> dict:
-        """Summarises a collection epoch's per-step records ((T, B) arrays); returns the row."""
+        """Summarises a collection epoch's per-step records ((T, B) arrays); returns the row.
+
+        train/success_rate counts every ended episode, seated with or without the installer's
+        help; train/autonomous_success_rate only those seated with no takeover (the policy's
+        own). installer/intervention_rate is per step, installer/episode_takeover_rate the share
+        of ended episodes with a takeover; takeover time is in minutes of simulated control."""
         done = out["done"].astype(bool)
         episodes = int(done.sum())
-        takeover = float(out["intervened"].sum()) * control_dt
-        self._takeover_s[seed] = self._takeover_s.get(seed, 0.0) + takeover
+        takeover_min = float(out["intervened"].sum()) * control_dt / 60.0
+        self._takeover_s[seed] = self._takeover_s.get(seed, 0.0) + 60.0 * takeover_min
+        rate = lambda x: float(np.mean(x[done])) if episodes else math.nan
         metrics = {
             "train/episodes": episodes,
-            "train/success_rate": float(out["success"][done].mean()) if episodes else math.nan,
+            "train/success_rate": rate(out["success"]),
             "train/reward": float(out["reward"].mean()),
             "installer/intervention_rate": float(out["intervened"].mean()),
-            "installer/takeover_s": takeover,
-            "installer/cumulative_takeover_s": self._takeover_s[seed],
+            "installer/takeover_min": takeover_min,
+            "installer/cumulative_takeover_min": self._takeover_s[seed] / 60.0,
             "env/diverged": int(out["diverged"].sum()),
         }
+        if "installer/episode/takeovers" in out:  # at episode ends: that episode's takeovers
+            helped = out["installer/episode/takeovers"] > 0
+            metrics["train/autonomous_success_rate"] = rate(out["success"] & ~helped)
+            metrics["installer/episode_takeover_rate"] = rate(helped)
         for k, v in out.items():
             if k.startswith("installer/episode/"):  # running counts: read where episodes end
                 metrics[k] = float(np.mean(v[done])) if episodes else math.nan
@@ -164,11 +174,15 @@ class RunLogger:
 
         elapsed = self._elapsed()
         eta = elapsed / max(epoch, 1) * (total - epoch)
-        sr = mean("train/success_rate")
-        sr_text = "   n/a" if math.isnan(sr) else f"{sr:6.1%}"  # no episode ended this epoch
+        def pct(key: str) -> str:
+            v = mean(key) if all(key in r for r in rows) else math.nan
+            return "   n/a" if math.isnan(v) else f"{v:6.1%}"  # n/a: no episode ended
+
         self.console(
             f"[{stage:>8s}] epoch {epoch:>4d}/{total}  step {step:>9,d}  "
-            f"train success {sr_text}  interventions {mean('installer/intervention_rate'):5.1%}  "
+            f"train success {pct('train/success_rate')} (alone "
+            f"{pct('train/autonomous_success_rate')})  "
+            f"interventions {mean('installer/intervention_rate'):5.1%}  "
             f"{mean('time/env_steps_per_s'):8,.0f} steps/s  ETA {eta / 60:5.1f} min"
         )
 
@@ -205,17 +219,23 @@ class RunLogger:
         fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
         for key, label in (
             ("eval/success_rate", "held-out"),
-            ("train/success_rate", "training (with takeovers)"),
+            ("train/success_rate", "training, takeovers helping"),
+            ("train/autonomous_success_rate", "training, no takeover"),
         ):
             x, y = series(key)
             axes[0].plot(x, y, marker="o" if key.startswith("eval") else None, label=label)
         axes[0].set(title="success rate", xlabel="environment steps", ylim=(-0.02, 1.02))
         axes[0].legend()
-        x, y = series("installer/intervention_rate")
-        axes[1].plot(x, y)
+        for key, label in (
+            ("installer/intervention_rate", "per step"),
+            ("installer/episode_takeover_rate", "episodes with a takeover"),
+        ):
+            x, y = series(key)
+            axes[1].plot(x, y, label=label)
         axes[1].set(title="intervention rate", xlabel="environment steps", ylim=(-0.02, 1.02))
-        x, y = series("installer/cumulative_takeover_s")
-        axes[2].plot(x, np.asarray(y) / 60.0)
+        axes[1].legend()
+        x, y = series("installer/cumulative_takeover_min")
+        axes[2].plot(x, y)
         axes[2].set(title="cumulative takeover", xlabel="environment steps", ylabel="minutes")
         for ax in axes:
             ax.grid(alpha=0.3)

@@ -32,18 +32,23 @@ def test_an_epochs_row_reads_episode_counts_where_episodes_end(tmp_path):
         "installer/intervened": np.array([1, 1, 1, 1, 0, 0], np.float32)[:, None],
         "installer/episode/steps": running,
         "installer/episode/takeover_s": np.array([0.1, 0.2, 0.3, 0.4, 0, 0])[:, None],
+        "installer/episode/takeovers": np.array([1, 1, 1, 1, 0, 0], np.float32)[:, None],
     }
     logger = RunLogger(tmp_path, quiet=True)
     row = logger.log_collect(60, out, control_dt=0.1, stage="online")
     assert row["train/episodes"] == 1 and row["train/success_rate"] == 1.0
     assert row["installer/episode/steps"] == 4.0
     assert row["installer/episode/takeover_s"] == pytest.approx(0.4)
-    assert row["installer/takeover_s"] == pytest.approx(0.4)  # the epoch's takeover time
+    assert row["installer/takeover_min"] == pytest.approx(0.4 / 60)  # the epoch's takeover
+    # seated, but with the installer's help: no autonomous success
+    assert row["train/autonomous_success_rate"] == 0.0
+    assert row["installer/episode_takeover_rate"] == 1.0
     assert row["installer/intervention_rate"] == pytest.approx(4 / 6)
     out["done"][:] = False  # an epoch in which no episode ends has no episode statistics
     row = logger.log_collect(120, out, control_dt=0.1, stage="online")
     assert math.isnan(row["installer/episode/steps"])
-    assert row["installer/cumulative_takeover_s"] == pytest.approx(0.8)
+    assert row["installer/cumulative_takeover_min"] == pytest.approx(0.8 / 60)
+    assert math.isnan(row["train/autonomous_success_rate"])
     logger.close()
 
 

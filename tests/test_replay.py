@@ -311,6 +311,11 @@ def test_offline_half_draws_takeovers_in_proportion():
     np.testing.assert_array_equal(np.asarray(batch["intervened"][:2048][from_online, 0]), 1.0)
     plain = sample(offline, online, jax.random.key(0), 4096, 3, 0.9, False)
     assert (np.asarray(plain["observations"]["state"][:2048, 2]) < 1000.0).all()
+    # the default is the paper's routing: takeovers reach batches through the online half only
+    default = jax.jit(replay.sample_mixed, static_argnums=(3, 4, 5))
+    batch = default(offline, online, jax.random.key(0), 4096, 3, 0.9)
+    assert (np.asarray(batch["observations"]["state"][:2048, 2]) < 1000.0).all()
+    assert (np.asarray(batch["observations"]["state"][2048:, 2]) >= 1000.0).all()
     # no takeovers yet: the offline half is all demos, and nothing invalid leaks in
     none = fill(make_history(4, 30, seed=3), 120)
     none = none.replace(data={**none.data, "intervened": jnp.zeros_like(none.data["intervened"])})

@@ -171,9 +171,10 @@ def test_takeover_before_entry_hands_back_squared_up(installer):
     chex.assert_tree_all_finite(out)
 
 
-def test_takeover_inside_finishes_the_insertion(installer):
+def test_takeover_inside_hands_back_once_the_recovery_is_done(installer):
     """A 5 deg yawed panel pushed straight enters, then cannot go on (clearance loss inside,
-    then it binds): the installer backs out, pivots, wiggles and seats it itself."""
+    then it binds): the installer backs out, pivots and wiggles it square, and hands back as
+    soon as the cue has cleared and the recovery is over; the agent's push then seats it."""
     out = run_fake(installer, PUSH, 60, rot_deg=(0, 0, 5))
     interv = out["transition"]["intervened"][:, 0]
     start = int(np.argmax(interv))
@@ -184,8 +185,15 @@ def test_takeover_inside_finishes_the_insertion(installer):
     done = out["done"][:, 0]
     end = int(np.argmax(done))
     assert done.any() and out["transition"]["reward"][end, 0] == 1.0
-    assert interv[start : end + 1].all()  # no hand-back while the panel is in the opening
-    assert out["agent_must_replan"][end, 0]
+    back = start + int(np.argmin(interv[start:]))  # first agent step after the segment
+    assert start < back <= end, "the installer carried the insertion to the seat"
+    assert back - start >= installer.cfg.min_takeover_steps
+    assert not interv[back : end + 1].any()  # the agent finished the insertion itself
+    # handed back square: the cue has cleared
+    fired = [out["metrics"][f"installer/fired/{k}"][back, 0] for k in P.PREDICATES]
+    assert not any(fired)
+    np.testing.assert_allclose(out["transition"]["action"][back, 0], PUSH)
+    assert out["agent_must_replan"][back - 1, 0] and out["agent_must_replan"][end, 0]
 
 
 def test_disabled_worlds_only_watch(installer):

@@ -342,10 +342,13 @@ class QCFQLAgent(struct.PyTreeNode):
             params[name] = optax.apply_updates(params[name], updates)
         return params, opt_state
 
-    def update(self, batch: Batch) -> tuple[QCFQLAgent, dict[str, jax.Array]]:
+    def update(
+        self, batch: Batch, critic_only: bool = False
+    ) -> tuple[QCFQLAgent, dict[str, jax.Array]]:
         """One gradient step on critic, teacher and student, then Polyak the target critic.
 
         Pure and scannable: ``lax.scan(lambda a, b: a.update(b), agent, batches)``.
+        ``critic_only`` (static) steps the critic alone, the policy frozen (a critic warm-up).
         """
         rng, key_aug, key_loss = jax.random.split(self.rng, 3)
         batch = augment_batch(key_aug, batch, self.config.encoder, self.config.augment_pad)
@@ -355,7 +358,8 @@ class QCFQLAgent(struct.PyTreeNode):
             return terms["critic"] + terms["flow"] + terms["actor"], info
 
         grads, info = jax.grad(total_loss, has_aux=True)(self.params)
-        params, opt_state = self._apply_grads(grads, ("critic", "flow", "actor"))
+        names = ("critic",) if critic_only else ("critic", "flow", "actor")
+        params, opt_state = self._apply_grads(grads, names)
         info["critic/grad_norm"] = optax.tree.norm(grads["critic"])
         info["actor/grad_norm"] = optax.tree.norm(grads["actor"])
         info["actor/flow_grad_norm"] = optax.tree.norm(grads["flow"])

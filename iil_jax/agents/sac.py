@@ -265,11 +265,14 @@ class SACAgent(struct.PyTreeNode):
         }
         return terms, info
 
-    def update(self, batch: Batch) -> tuple[SACAgent, dict[str, jax.Array]]:
+    def update(
+        self, batch: Batch, critic_only: bool = False
+    ) -> tuple[SACAgent, dict[str, jax.Array]]:
         """One joint gradient step on critic, actor and temperature; Polyak the target critic.
 
         Pure and scannable. (HIL-SERL's several critic steps per actor step are a trainer-side
-        choice: call ``update`` on more batches.)
+        choice: call ``update`` on more batches.) ``critic_only`` (static) steps the critic
+        alone, actor and temperature frozen (a critic warm-up).
         """
         rng, key_aug, key_loss = jax.random.split(self.rng, 3)
         batch = augment_batch(key_aug, batch, self.config.encoder, self.config.augment_pad)
@@ -280,7 +283,7 @@ class SACAgent(struct.PyTreeNode):
 
         grads, info = jax.grad(total_loss, has_aux=True)(self.params)
         params, opt_state = dict(self.params), dict(self.opt_state)
-        for name in ("critic", "actor", "temperature"):
+        for name in ("critic",) if critic_only else ("critic", "actor", "temperature"):
             updates, opt_state[name] = self.tx.update(grads[name], opt_state[name], params[name])
             params[name] = optax.apply_updates(params[name], updates)
         info["critic/grad_norm"] = optax.tree.norm(grads["critic"])

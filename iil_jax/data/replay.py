@@ -377,12 +377,13 @@ def sample_mixed(
     batch_size: int,
     horizon: int,
     gamma: float,
-    interventions_offline: bool = True,
+    interventions_offline: bool = False,
 ) -> Batch:
     """50 % offline and 50 % online chunks, concatenated in that order.
 
-    The offline half is the demonstrations plus, with `interventions_offline`, the installer's
-    takeovers (SPEC: intervened steps go to both buffers). Takeovers are not copied: they are
+    The offline half is the demonstrations (the paper: takeovers are appended to the online
+    buffer only) or, with `interventions_offline` (HIL-SERL-style), the demonstrations plus the
+    installer's takeovers. Takeovers are not copied: they are
     drawn from the online buffer's intervened slots, each offline row from them with probability
     ``takeovers / (takeovers + demo transitions)``, i.e. uniformly over the union.
 

@@ -15,10 +15,11 @@ Who drives a step is decided *before* it, from the observation the action is cho
 * a segment starts when any predicate fires on the current observation (the installer is put
   into a recovery: back out, pivot to a random side, wiggle, push on; or squaring up when the
   panel has not entered yet);
-* a segment that began before the opening ends when the installer has the panel squared up at
-  the standoff (it holds it there, never pushing in), no predicate fires and it lasted
-  `min_takeover_steps`; one that began with the panel inside is finished by the installer (the
-  episode ends at seating); `max_takeover_steps` caps a segment in any case;
+* it ends as soon as the cue has cleared and the corrective segment is over: no predicate fires,
+  it lasted `min_takeover_steps`, and the installer is out of its recovery motions (inside the
+  opening: pushing on again; before it: squared up by its aim, never pushing in). It does not
+  carry an insertion to the seat: a hazard that persists keeps a predicate firing, and
+  `max_takeover_steps` caps a segment in any case;
 * the executed action is the installer's where it drives (`intervened=True`), the agent's
   elsewhere; `agent_must_replan` is set where the agent gets control back (or a world reset),
   so an interrupted chunk is dropped.
@@ -54,9 +55,9 @@ class SharingState:
     PREDICATES of the predicate that started it (-1: none); agent_must_replan (B,) bool: the agent
     must plan a fresh chunk before its next action; episode: per-episode accumulators; keys (B,);
     enabled (B,) bool: where the installer may take over (elsewhere it only watches: predicates
-    and hazards are still logged, a no-sharing baseline inside the same program); finish (B,)
-    bool: the current segment began with the panel inside the opening, so the installer seats it
-    (otherwise it squares the panel up before the opening and hands back).
+    and hazards are still logged, a no-sharing baseline inside the same program); inside_start (B,)
+    bool: the current segment began with the panel inside the opening, so the installer recovers
+    and pushes on (otherwise it squares the panel up before the opening, never pushing in).
     """
 
     env: State
@@ -69,7 +70,7 @@ class SharingState:
     episode: dict[str, jax.Array]
     keys: jax.Array
     enabled: jax.Array
-    finish: jax.Array
+    inside_start: jax.Array
 
 
 def _zeros_episode(n: int) -> dict[str, jax.Array]:
@@ -110,22 +111,27 @@ class ControlSharing:
         cues: P.Cues,
         keys: jax.Array,
         enabled: jax.Array,
-        finish: jax.Array,
+        inside_start: jax.Array,
     ):
         """Who drives the next step. Returns (drives, segment_steps, trigger, expert memory,
-        started, released, finish)."""
+        started, released, inside_start)."""
         cfg = self.cfg
         stack = jnp.stack([fired[name] for name in P.PREDICATES], axis=-1)  # (B, 5)
         any_fired = jnp.any(stack, axis=-1)
-        # hand back only before the opening, squared up at the standoff: a panel handed back half
-        # inside is at the mercy of one bad action (a 5 deg twist between the jambs wedges it
-        # with kN within a step), so a takeover that began inside finishes the job (seats it)
-        ready = jax.vmap(lambda c, m: E.ready_to_insert(cfg, self.geom, c, m))(cues, expert_mem)
-        recovered = ready & ~finish & ~any_fired
+        # hand back once the cue has cleared and the correction is done: the installer is out
+        # of its retract/pivot/wiggle motions and, for a panel still before the opening,
+        # squared up (by its aim); a panel inside is handed back pushing on
+        in_recovery = jnp.isin(expert_mem.phase, jnp.asarray(E.RECOVERY_PHASES))
+        squared = jax.vmap(lambda c, m: E.aligned(cfg, c, m.aim_pos, m.aim_rot))(cues, expert_mem)
+        corrected = ~in_recovery & (inside_start | squared)
         long_enough = segment_steps >= cfg.min_takeover_steps
-        released = drives & ((recovered & long_enough) | (segment_steps >= cfg.max_takeover_steps))
+        released = drives & (
+            (corrected & long_enough & ~any_fired) | (segment_steps >= cfg.max_takeover_steps)
+        )
         started = ~drives & any_fired & enabled
-        finish = jnp.where(started, cues.depth(self.geom) > 0.0, finish & drives & ~released)
+        inside_start = jnp.where(
+            started, cues.depth(self.geom) > 0.0, inside_start & drives & ~released
+        )
         forced = jax.vmap(lambda c, k, m: E.force_recovery(cfg, self.geom, c, k, m))(
             cues, keys, expert_mem
         )
@@ -135,7 +141,7 @@ class ControlSharing:
         first = jnp.argmax(stack, axis=-1).astype(jnp.int32)
         trigger = jnp.where(started, first, jnp.where(new_drives, trigger, -1))
         segment_steps = jnp.where(new_drives & ~started, segment_steps, 0).astype(jnp.int32)
-        return new_drives, segment_steps, trigger, expert_mem, started, released, finish
+        return new_drives, segment_steps, trigger, expert_mem, started, released, inside_start
 
     # ------------------------------------------------------------------ API
     def reset(self, key: jax.Array, enabled: jax.Array | None = None) -> SharingState:
@@ -150,7 +156,7 @@ class ControlSharing:
         expert_mem = jax.vmap(lambda c, k: E.init_memory(self.cfg, self.geom, c, k))(
             cues, jax.random.split(key_mem, n)
         )
-        drives, seg, trig, expert_mem, _, _, finish = self._decide(
+        drives, seg, trig, expert_mem, _, _, inside_start = self._decide(
             self._fired(cues, watch),
             jnp.zeros((n,), bool),
             jnp.zeros((n,), jnp.int32),
@@ -172,7 +178,7 @@ class ControlSharing:
             episode=_zeros_episode(n),
             keys=jax.random.split(key_loop, n),
             enabled=enabled,
-            finish=finish,
+            inside_start=inside_start,
         )
 
     def step(self, ss: SharingState, agent_action: jax.Array) -> tuple[SharingState, dict]:
@@ -187,7 +193,7 @@ class ControlSharing:
         # the installer acts on the same observation; its memory advances only while it drives
         inst_action, inst_mem = jax.vmap(
             lambda c, k, m, f: E.expert_policy(cfg, geom, c, k, m, allow_insert=f)
-        )(cues, key_act, ss.expert, ss.finish)
+        )(cues, key_act, ss.expert, ss.inside_start)
         drives = ss.installer_drives
         expert_mem = tree_where(drives, inst_mem, ss.expert)
         action = jnp.where(drives[:, None], inst_action, agent_action)
@@ -230,7 +236,7 @@ class ControlSharing:
         seg = jnp.where(ended, 0, seg)
         trigger = jnp.where(ended, -1, ss.trigger)
         fired_next = self._fired(new_cues, watch)
-        next_drives, seg, trigger, expert_mem, _, released, finish = self._decide(
+        next_drives, seg, trigger, expert_mem, _, released, inside_start = self._decide(
             fired_next,
             drives_reset,
             seg,
@@ -239,7 +245,7 @@ class ControlSharing:
             new_cues,
             key_decide,
             ss.enabled,
-            ss.finish & ~ended,
+            ss.inside_start & ~ended,
         )
         # a finished segment starts the count of re-insertions afresh: the installer's attempt
         # was its own, not the agent's
@@ -280,7 +286,7 @@ class ControlSharing:
             episode=ep,
             keys=keys,
             enabled=ss.enabled,
-            finish=finish,
+            inside_start=inside_start,
         )
         return new_ss, {
             "transition": transition,
