@@ -36,7 +36,7 @@ import numpy as np
 import yaml
 from flax import struct
 
-from iil_jax import checkpoint, evaluation
+from iil_jax import checkpoint, evaluation, resources
 from iil_jax import config as config_lib
 from iil_jax.agents import FlowBCAgent, QCFQLAgent, SACAgent
 from iil_jax.data import replay
@@ -47,7 +47,7 @@ from iil_jax.installer.predicates import HUMAN_AIM
 from iil_jax.installer.rollouts import expert_rollout, init_carry
 from iil_jax.outputs import RunLogger
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "default.yaml"
+DEFAULT_CONFIG = resources.config_path("default")  # packaged: found from any directory
 AGENTS = {"qc_fql": QCFQLAgent, "sac": SACAgent, "flow_bc": FlowBCAgent}
 
 
@@ -563,7 +563,12 @@ def parse_seeds(text: str | None) -> tuple[int, ...] | None:
 def parser() -> argparse.ArgumentParser:
     """The command line of `python -m iil_jax.train`."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--config", default=None, help="YAML config (default: configs/default.yaml)")
+    p.add_argument(
+        "--config",
+        default=None,
+        help="YAML config file, or a packaged config's name "
+        f"({', '.join(resources.config_names())}; default: default)",
+    )
     p.add_argument(
         "--set",
         nargs="*",
@@ -590,6 +595,29 @@ def parser() -> argparse.ArgumentParser:
         help="do not keep compiled programs in ~/.cache/iil_jax (re-runs start faster)",
     )
     return p
+
+
+def physics_line(impl: str) -> str:
+    """The log line that says which physics backend and device a run uses, and what else the
+    machine offers (Warp needs warp-lang and an NVIDIA GPU)."""
+    from mujoco.mjx import warp as mjx_warp  # mjx's own record of whether Warp loaded
+
+    device = jax.devices()[0]
+    on = "cpu" if device.platform == "cpu" else f"{device.platform} ({device.device_kind})"
+    nvidia = device.platform == "gpu" and "nvidia" in device.device_kind.lower()
+    warp_loads = bool(mjx_warp.WARP_INSTALLED) and mjx_warp.mujoco_warp is not None
+    line = f"physics: impl={impl} on {on}"
+    if impl == "warp":
+        if nvidia:
+            return line
+        return f"{line} (MuJoCo Warp is meant for NVIDIA GPUs; env.impl=jax runs anywhere)"
+    if nvidia and warp_loads:
+        return f"{line} (--set env.impl=warp is several times faster on this GPU)"
+    if nvidia:
+        return f"{line} (install .[warp] for impl=warp, several times faster on this GPU)"
+    if warp_loads:
+        return f"{line} (impl=warp needs an NVIDIA GPU)"
+    return f"{line} (install .[warp] and use an NVIDIA GPU for impl=warp)"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -622,7 +650,13 @@ def main(argv: list[str] | None = None) -> int:
             cfg = config_lib.build_config(meta["config"])
             seeds = tuple(meta["seeds"])
         else:
-            cfg = config_lib.load_config(args.config or DEFAULT_CONFIG, args.set)
+            config = resources.config_path(args.config) if args.config else DEFAULT_CONFIG
+            if not config.is_file():
+                raise config_lib.ConfigError(
+                    f"--config {args.config}: no such file, nor a packaged config "
+                    f"({', '.join(resources.config_names())})"
+                )
+            cfg = config_lib.load_config(config, args.set)
             seeds = parse_seeds(args.seeds) or (cfg.train.seed,)
             if len(seeds) > 1:
                 make_train(cfg, len(seeds))  # rejects what a sweep cannot run, before any output
@@ -646,6 +680,7 @@ def main(argv: list[str] | None = None) -> int:
         f"run dir: {run_dir}  |  method {cfg.train.method}  |  seeds {list(seeds)}  |  "
         f"{cfg.env.num_envs} worlds on {jax.default_backend()}"
     )
+    logger.console(physics_line(cfg.env.impl))
     try:
         walltime_s = 60 * args.walltime_min - (time.perf_counter() - t_start)
         finals = run(

@@ -11,12 +11,13 @@ Clearance convention (used everywhere in iil_jax): the rough opening is the pane
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import mujoco
 import numpy as np
 
-ASSETS_DIR = Path(__file__).resolve().parents[2] / "assets"
+from iil_jax import resources
+
+ASSETS_DIR = resources.assets_dir()  # the checkout's assets/, shipped as iil_jax.assets
 SCENE_XML = ASSETS_DIR / "window_scene.xml"
 
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
