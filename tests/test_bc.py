@@ -61,11 +61,23 @@ def test_flow_keeps_both_modes_where_a_gaussian_averages():
     gauss = GaussianBCAgent.create(jax.random.key(3), example, ACT_DIM, gauss_config)
     gauss, _ = train_on_fresh_batches(gauss, steps=2_000, batch_size=128, seed=4)
 
-    test_obs = bimodal_batch(jax.random.key(5), 512)["observations"]
+    # Each rate below is a fraction of n_test = 512 sampled chunks. The keys are fixed, so a run
+    # is deterministic on one stack; the margins are for what moves it: other library versions
+    # (other rounding, so another trained net) and the sample of test chunks. Measured with
+    # jax 0.10.2, flax 0.12.8, optax 0.2.9 over 3 training seeds x 3 sampling keys: near a mode,
+    # teacher 0.96-0.98 and student 0.885-0.95 (these keys: 0.965 and 0.885, so the former 0.9
+    # threshold failed); mode +0.8 picked 0.48-0.555; coherent 0.998-1.0. The binomial standard
+    # error at n = 512 is 0.014 at p = 0.885 (0.022 at most); training seeds moved the student's
+    # rate by up to 0.06. Hence near a mode >= 0.8 (6 standard errors and more than that seed
+    # spread below the lowest rate seen; the Gaussian, averaging the modes, stays < 0.05), each
+    # mode 0.3-0.7 (>= 6 standard errors from every measured rate) and coherent > 0.95.
+    n_test = 512
+    test_obs = bimodal_batch(jax.random.key(5), n_test)["observations"]
     teacher = flow.sample_actions(test_obs, jax.random.key(6))  # act_with="teacher"
     student = flow.policy.sample_actions(test_obs, jax.random.key(7))
     for name, chunks in (("teacher", teacher), ("student", student)):
-        assert near_a_mode(chunks).mean() >= 0.9, name
+        assert chunks.shape[0] == n_test
+        assert near_a_mode(chunks).mean() >= 0.8, name
         assert 0.3 < float(jnp.mean(chunks[:, 0] > 0)) < 0.7, name  # both modes, not one
         # Chunks are coherent: both steps of a chunk pick the same mode.
         assert float(jnp.mean(jnp.sign(chunks[:, 0]) == jnp.sign(chunks[:, 1]))) > 0.95, name
