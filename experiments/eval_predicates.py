@@ -31,6 +31,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import yaml
 
 from iil_jax import checkpoint
 from iil_jax.envs import BatchEnv, EnvConfig, WindowInsertionEnv
@@ -42,11 +43,12 @@ from iil_jax.installer.sharing import ControlSharing
 # Installer settings compared, as overrides of InstallerConfig: "before" is the calibration the
 # predicates had before they were judged by their consequences; "default" is today's.
 BEFORE = {
-    "entry_tolerance": 0.0003,
-    "contact_force": 5.0,
+    "misfit_tolerance": 0.0003,
+    "approach_speed": 0.0,
+    "funnel_slope": 2.0,
     "stall_window": 10,
     "stall_progress": 0.002,
-    "wedge_force": 40.0,
+    "wedge_alarm_force": 40.0,
     "wedge_angle_deg": 1.5,
     "max_reinsertions": 3,
 }
@@ -107,6 +109,10 @@ def main() -> None:
     p.add_argument("--obs-mode", default=EnvConfig().obs_mode)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--settings", default=",".join(SETTINGS), help="names in SETTINGS")
+    p.add_argument(
+        "--try", dest="tries", action="append", default=[], metavar="NAME:KEY=V,KEY=V",
+        help="an extra setting: InstallerConfig overrides on top of the default",
+    )
     p.add_argument("--sharing", action="store_true", help="also measure takeover rates")
     p.add_argument("--sharing-steps", type=int, default=300)
     p.add_argument("--out", default=None, help="JSON file for the full results")
@@ -127,7 +133,12 @@ def main() -> None:
         EnvConfig(impl=args.impl, obs_mode=args.obs_mode, num_envs=args.episodes)
     )
     benv = BatchEnv(env)
-    settings = {name: SETTINGS[name] for name in args.settings.split(",")}
+    settings = {name: SETTINGS[name] for name in args.settings.split(",") if name}
+    for text in args.tries:
+        name, _, pairs = text.partition(":")
+        settings[name] = {
+            k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in pairs.split(",") if kv)
+        }
     watchers = {
         name: judge.with_overrides(P.InstallerConfig(), over) for name, over in settings.items()
     }

@@ -140,10 +140,14 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
         }
         return offline, stats
 
-    def collect(agent, buffer, collector: Collector, key: jax.Array, steps: int, share_on):
-        """`steps` lockstep control steps: the agent's chunks, the installer's takeovers, inserts.
+    def collect(
+        agent, buffer, collector: Collector, key: jax.Array, steps: int, share_on, active
+    ):
+        """`active` (<= `steps`) lockstep control steps: the agent's chunks, the installer's
+        takeovers, inserts. Records are (steps, B); those past `active` are zeros.
 
-        `share_on` is traced (not static), so warm-up and online epochs share one program."""
+        `share_on` and `active` are traced (not static), so warm-up epochs (the last one cut
+        short) and online epochs share one program."""
         share = collector.share.replace(
             enabled=jnp.broadcast_to(share_on, collector.share.enabled.shape)
         )
@@ -170,12 +174,21 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
                 rec["env/render_full"] = ss.env.metrics["env/render_full"]
             return (buf, ss, queue), rec
 
-        keys = jax.random.split(key, steps)
-        (buffer, share, queue), out = jax.lax.scan(body, (buffer, share, collector.queue), keys)
+        def maybe(carry, x):
+            i, key = x
+            # a real branch (skipped work) for one seed; a select under the seed vmap
+            skip = lambda c, k: (c, jax.tree.map(jnp.zeros_like, jax.eval_shape(body, c, k)[1]))
+            return jax.lax.cond(i < active, body, skip, carry, key)
+
+        xs = (jnp.arange(steps), jax.random.split(key, steps))
+        (buffer, share, queue), out = jax.lax.scan(maybe, (buffer, share, collector.queue), xs)
         return buffer, Collector(share=share, queue=queue), out
 
-    def update(agent, offline, online, key: jax.Array, n: int, pretrain: bool):
-        """`n` gradient steps: demos only (Stage I) or 50/50 offline/online (Stage III)."""
+    def update(
+        agent, offline, online, key: jax.Array, n: int, pretrain: bool, critic_only: bool = False
+    ):
+        """`n` gradient steps: demos only (Stage I) or 50/50 offline/online (Stage III; with
+        `critic_only`, a critic warm-up in Stage II)."""
 
         def body(agent, key):
             if pretrain:
@@ -185,7 +198,7 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
                 batch = replay.sample_mixed(
                     offline, online, key, batch_size, h, gamma, cfg.train.interventions_offline
                 )
-                step = agent.update
+                step = functools.partial(agent.update, critic_only=critic_only)
             agent, info = step(batch)
             return agent, info
 
@@ -302,18 +315,18 @@ def make_train(cfg: config_lib.Config, num_seeds: int = 1) -> types.SimpleNamesp
         # the online buffer and the collector are donated: a collection epoch updates them in
         # place instead of holding two copies (the buffer can be tens of GB with pixels)
         phases.collect = jax.jit(p.collect, static_argnums=4, donate_argnums=(1, 2))
-        phases.update = jax.jit(p.update, static_argnums=(4, 5))
+        phases.update = jax.jit(p.update, static_argnums=(4, 5, 6))
         phases.evaluate = jax.jit(p.evaluate)
     else:
         phases.init = jax.jit(jax.vmap(p.init))
         phases.stage_one = jax.jit(jax.vmap(p.stage_one))
         phases.collect = jax.jit(
-            jax.vmap(p.collect, in_axes=(0, 0, 0, 0, None, None)),
+            jax.vmap(p.collect, in_axes=(0, 0, 0, 0, None, None, None)),
             static_argnums=4,
             donate_argnums=(1, 2),
         )
         phases.update = jax.jit(
-            jax.vmap(p.update, in_axes=(0, 0, 0, 0, None, None)), static_argnums=(4, 5)
+            jax.vmap(p.update, in_axes=(0, 0, 0, 0, None, None, None)), static_argnums=(4, 5, 6)
         )
         # every seed is judged on the same held-out episodes (and pinned starts, if given)
         evaluate = jax.vmap(p.evaluate, in_axes=(0, None, None))
@@ -368,8 +381,23 @@ def epochs_of(cfg: config_lib.Config) -> tuple[int, int]:
     tc, b = cfg.train, cfg.env.num_envs
     if not cfg.method["online"]:
         return 0, 0
-    warm = math.ceil(tc.warmup_steps / (b * tc.steps_per_epoch))
+    warm = math.ceil(warmup_control_steps(cfg) / tc.steps_per_epoch)
     return warm, math.ceil(tc.online_steps / (b * tc.steps_per_epoch))
+
+
+def warmup_control_steps(cfg: config_lib.Config) -> int:
+    """Stage II's length in control steps of every world: `train.warmup_steps` env steps over
+    all worlds, rounded up to whole lockstep steps (2,000 at 1,024 worlds: 2 steps, 2,048)."""
+    return math.ceil(cfg.train.warmup_steps / cfg.env.num_envs)
+
+
+def epoch_control_steps(cfg: config_lib.Config, epoch: int) -> int:
+    """Control steps of every world in epoch `epoch` (1-based): `steps_per_epoch`, but the
+    last warm-up epoch ends where Stage II's count does."""
+    warm_epochs, _ = epochs_of(cfg)
+    if epoch < warm_epochs or epoch > warm_epochs:
+        return cfg.train.steps_per_epoch
+    return warmup_control_steps(cfg) - (warm_epochs - 1) * cfg.train.steps_per_epoch
 
 
 def device_memory() -> dict[str, float]:
@@ -480,21 +508,31 @@ def run(
         key_c, key_u = _split(_fold(key_train, epoch), 2)
         warm = epoch <= warm_epochs
         share_on = jnp.asarray(cfg.method["interventions"] and not warm)
+        active = epoch_control_steps(cfg, epoch)
         online, collector, out = phases.collect(
-            agent, state.online, state.collector, key_c, tc.steps_per_epoch, share_on
+            agent,
+            state.online,
+            state.collector,
+            key_c,
+            tc.steps_per_epoch,
+            share_on,
+            jnp.asarray(active, jnp.int32),
         )
         state = state.replace(online=online, collector=collector)
         # a sync per epoch (one dispatch latency, against seconds of work) splits its time
         jax.block_until_ready(state.online)
         t_collect = time.perf_counter() - t0
         info = {}
-        if not warm:  # Stage II takes no gradient step
+        critic_warmup = warm and tc.warmup_updates == "critic"
+        if not warm or critic_warmup:  # Stage II takes no gradient step, or critic steps only
             agent, info = phases.update(
-                agent, state.offline, state.online, key_u, tc.updates_per_epoch, False
-            )
-        env_steps += b * tc.steps_per_epoch
+                agent, state.offline, state.online, key_u, tc.updates_per_epoch, False,
+                critic_warmup,
+            )  # fmt: skip
+        env_steps += b * active
         out, info = jax.device_get((out, info))
-        rate = b * tc.steps_per_epoch / (time.perf_counter() - t0)
+        out = jax.tree.map(lambda x: x[:active], out)  # the steps this epoch took
+        rate = b * active / (time.perf_counter() - t0)
         t_update = time.perf_counter() - t0 - t_collect  # with the metrics' transfer
         memory = device_memory()
         rows = []

@@ -19,7 +19,7 @@ from iil_jax.outputs import RunLogger
 TINY = [
     "train.num_demos=2",
     "train.bc_steps=30",
-    "train.warmup_steps=20",
+    "train.warmup_steps=14",  # 7 control steps of 2 worlds: a warm-up epoch cut short
     "train.online_steps=20",
     "train.steps_per_epoch=10",
     "train.updates_per_epoch=5",
@@ -101,7 +101,7 @@ def test_a_seed_sweep_traces_every_phase_with_the_arguments_run_passes():
         lambda a, k: phases.update(a, offline, online, k, 2, True), agent, key_train
     )
     online, collector, out = jax.eval_shape(
-        lambda a, k, on: phases.collect(a, online, collector, k, 3, on),
+        lambda a, k, on: phases.collect(a, online, collector, k, 3, on, jnp.asarray(2)),
         agent,
         key_train,
         jnp.asarray(True),
@@ -286,10 +286,12 @@ def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method
     if not online:
         return
     bc_steps = 0 if method == "hil_serl" else 30
-    # Stage II takes no gradient step: the counter stays at the BC stage's
-    for r in rows:
-        if r["stage"] == "warmup":
-            assert r["train/gradient_steps"] == bc_steps
+    # Stage II takes no gradient step: the counter stays at the BC stage's; it lasts
+    # warmup_steps env steps (14: 7 control steps of 2 worlds, not a whole epoch of 10)
+    warm_rows = [r for r in rows if r["stage"] == "warmup"]
+    assert [r["step"] for r in warm_rows] == [14]
+    for r in warm_rows:
+        assert r["train/gradient_steps"] == bc_steps
     online_rows = [r for r in rows if r["stage"] == "online"]
     # Stage III: ceil(20 env steps / (2 worlds x 10 steps)) = 1 epoch of 5 updates
     assert len(online_rows) == 1 and online_rows[-1]["train/gradient_steps"] == bc_steps + 5
@@ -297,6 +299,30 @@ def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method
     assert any(k.startswith("installer/") for k in online_rows[-1])
     if config_lib.METHODS[method]["interventions"] is False:
         assert all(r["installer/intervention_rate"] == 0 for r in online_rows)
+
+
+def test_stage_two_lasts_warmup_steps_rounded_to_whole_control_steps():
+    def of(num_envs, warmup_steps, steps_per_epoch=20):
+        cfg = config_lib.load_config(
+            None,
+            [f"env.num_envs={num_envs}", f"train.warmup_steps={warmup_steps}",
+             f"train.steps_per_epoch={steps_per_epoch}", "train.online_steps=1"],
+        )  # fmt: skip
+        warm, online = train.epochs_of(cfg)
+        return [train.epoch_control_steps(cfg, e) for e in range(1, warm + online + 1)]
+
+    # 2,000 env steps at 1,024 worlds: 2 control steps (2,048 env steps), then one online epoch
+    assert of(1024, 2000) == [2, 20]
+    assert of(2, 45, 10) == [10, 10, 3, 10]  # 23 control steps: two epochs and a short one
+    assert of(4, 80) == [20, 20]  # a whole epoch
+    assert of(4, 0) == [20]  # no warm-up
+
+
+def test_takeovers_feed_the_online_buffer_only_by_default():
+    """The paper's routing: the offline half of every batch is the demonstrations."""
+    assert config_lib.TrainConfig().interventions_offline is False
+    cfg = config_lib.load_config("configs/qc_fql.yaml")
+    assert cfg.train.interventions_offline is False
 
 
 def test_a_resume_given_a_checkpoint_path_continues_in_its_run_directory(

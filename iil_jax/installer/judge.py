@@ -166,11 +166,13 @@ def replay_predicates(
     """Every predicate of `cfg` on recorded cues (leaves (T, B, ...)), as the watcher of
     `ControlSharing` would have evaluated them step by step: {name: (T, B) bool}, False where
     the episode had ended (`live` (T, B))."""
+    cues = jax.tree.map(jnp.asarray, cues)
     first = jax.tree.map(lambda x: x[0], cues)
     mem0 = jax.vmap(lambda c: P.init_memory(cfg, geom, c))(first)
 
-    def body(mem, t):
-        c = jax.tree.map(lambda x: x[t], cues)
+    def body(mem, xs):
+        t, c = xs
+        # the first observation is already in the initial memory; later ones are recorded
         mem = jax.lax.cond(
             t > 0,
             lambda m: jax.vmap(lambda w, ci: P.update_memory(cfg, geom, w, ci))(m, c),
@@ -180,7 +182,7 @@ def replay_predicates(
         fired = jax.vmap(lambda ci, w: P.evaluate(cfg, geom, ci, w))(c, mem)
         return mem, fired
 
-    _, fired = jax.lax.scan(body, mem0, jnp.arange(live.shape[0]))
+    _, fired = jax.lax.scan(body, mem0, (jnp.arange(live.shape[0]), cues))
     return {k: v & live for k, v in fired.items()}
 
 

@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# The installer study on one GPU, in one go (about 25 minutes on an H100):
+#   1. the predicates judged by their consequences for the demonstrator, the perfect expert and
+#      a noisy demonstrator (1,024 worlds, 600 steps), before and after recalibration, with the
+#      takeover rate of each pilot as the policy under control sharing;
+#   2. the full method (configs/qc_fql.yaml, state observations, 20 demonstrations) trained for
+#      TRAIN_MIN minutes with the recalibrated installer, in parallel with step 1;
+#   3. the predicates judged for the trained agent as the pilot, and its takeover rate;
+#   4. the trained policy exported (PyTorch + JAX) and evaluated on 256 held-out episodes.
+# Usage: bash experiments/installer_study.sh OUT_DIR [TRAIN_MIN] [extra --set overrides...]
+set -euo pipefail
+out=${1:?usage: installer_study.sh OUT_DIR [TRAIN_MIN] [KEY=VALUE ...]}
+train_min=${2:-12}
+shift $(( $# > 1 ? 2 : 1 ))
+mkdir -p "$out"
+export PYTHONUNBUFFERED=1
+# two JAX processes share the GPU: neither may take 75% of its memory up front
+export XLA_PYTHON_CLIENT_PREALLOCATE=false
+
+python -m iil_jax.train --config configs/qc_fql.yaml \
+  --set env.impl=warp train.time_limit_min="$train_min" train.run_dir="$out/runs" \
+        train.checkpoint_buffer=false "$@" > "$out/train.log" 2>&1 &
+train_pid=$!
+
+python experiments/eval_predicates.py --impl warp --episodes 1024 --steps 600 \
+  --pilots demonstrator,expert,noisy --settings before,default --sharing --sharing-steps 600 \
+  --out "$out/eval_predicates_pilots.json" > "$out/eval_predicates_pilots.log" 2>&1 || true
+
+wait "$train_pid"
+run=$(ls -d "$out"/runs/*/ | head -n 1)
+cp "$run/metrics.jsonl" "$run/curves.png" "$run/final_eval.json" "$run/config.yaml" "$out/"
+python experiments/eval_predicates.py --impl warp --episodes 1024 --steps 600 \
+  --pilots "run:$run" --settings before,default --sharing --sharing-steps 600 \
+  --out "$out/eval_predicates_agent.json" > "$out/eval_predicates_agent.log" 2>&1 || true
+python -m iil_jax.export "$run" --out "$out/policy" > "$out/export.log" 2>&1 || true
+python -m iil_jax.evaluate "$run" --episodes 256 --out "$out/eval_256.json" \
+  > "$out/eval_256.log" 2>&1 || true
+echo "study done: $out"
