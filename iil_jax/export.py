@@ -43,6 +43,7 @@ from iil_jax.envs.window_insertion import (
     ACTION_DIM,
     CAMERAS,
     IMAGE_SHAPE,
+    PRIVILEGED_DIM,
     PROPRIO_DIM,
     STATE_DIM,
 )
@@ -65,15 +66,16 @@ class ExportError(ValueError):
 def default_obs_spec(cfg: config_lib.Config) -> dict[str, tuple[tuple[int, ...], Any]]:
     """The observation the env of ``cfg`` produces (only the keys an actor can consume)."""
     mode, enc = cfg.env.obs_mode, _policy_config(cfg.agent).encoder
-    if mode == "state":
-        return {enc.state_key: ((STATE_DIM,), jnp.float32)}
+    vector = {"state": STATE_DIM, "privileged": PRIVILEGED_DIM}  # the env's key is the mode
+    if mode in vector:
+        return {mode: ((vector[mode],), jnp.float32)}
     if mode == "pixels":
         spec = {key: (IMAGE_SHAPE, jnp.uint8) for key in CAMERAS if key in enc.image_keys}
         spec[enc.proprio_key] = ((PROPRIO_DIM,), jnp.float32)
         return spec
     raise ExportError(
-        f"env.obs_mode={mode!r}: the agents act on 'state' or on camera images; there is no "
-        "actor to export for this mode"
+        f"env.obs_mode={mode!r}: the agents act on 'state', 'privileged' or camera images; "
+        "there is no actor to export for this mode"
     )
 
 
@@ -166,7 +168,10 @@ def encoder_spec(agent_cfg: Any, obs_spec: ObsSpec) -> dict[str, Any]:
     cameras = [k for k in enc.image_keys if k in obs_spec]
     if not cameras:
         if enc.state_key not in obs_spec:
-            raise ExportError(f"observation spec {sorted(obs_spec)} has no {enc.state_key!r}")
+            raise ExportError(
+                f"observation spec {sorted(obs_spec)} has no {enc.state_key!r}, the key the "
+                "agent's encoder reads (its config's encoder.state_key)"
+            )
         return {
             "mode": "state",
             "state_key": enc.state_key,

@@ -58,8 +58,11 @@ def _as_initial_condition(init: InitialCondition | Mapping[str, Any]) -> Initial
 class WindowInsertionGymEnv(gymnasium.Env):
     """One :class:`WindowInsertionEnv` world as a ``gymnasium.Env``.
 
-    Observation: a ``Dict`` of the env's observation: ``proprio float32[18]``, plus ``state
-    float32[41]`` in state mode or ``wrist`` / ``side`` ``uint8[128, 128, 3]`` in pixels mode.
+    Observation: a ``Dict`` of the env's observation (``observation_spec``): ``proprio
+    float32[18]``, plus ``state float32[30]`` in state mode (proprio, the noisy pose estimate,
+    the flange wrench), ``privileged float32[41]`` in privileged mode, or ``wrist`` / ``side``
+    ``uint8[128, 128, 3]`` in pixels mode. ``info['privileged']`` is the exact task state in
+    every mode (for analysis; a policy that reads it is a privileged one).
     Action: ``Box(-1, 1, (7,))`` = ``[dp, dr, g]`` (scaled by the env to 0.025 m and 5 deg per
     step; ``g > 0`` holds suction). Reward 1 at seating. ``terminated`` at success or a dropped
     panel; ``truncated`` at the horizon or when the physics diverged.
@@ -134,6 +137,7 @@ class WindowInsertionGymEnv(gymnasium.Env):
             "step": int(info["step"]),
             "success": bool(info["success"] > 0),
             "diverged": bool(info["diverged"] > 0),
+            "privileged": np.array(info["privileged"]),
         }
         out.update({k: float(v) for k, v in self._state.metrics.items()})
         return out

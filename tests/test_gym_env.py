@@ -11,7 +11,13 @@ gymnasium = pytest.importorskip("gymnasium")
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
-from iil_jax.envs import PROPRIO_DIM, STATE_DIM, EnvConfig, InitialCondition  # noqa: E402
+from iil_jax.envs import (  # noqa: E402
+    PRIVILEGED_DIM,
+    PROPRIO_DIM,
+    STATE_DIM,
+    EnvConfig,
+    InitialCondition,
+)
 from iil_jax.gym_env import ENV_ID, WindowInsertionGymEnv  # noqa: E402
 
 HORIZON = 3
@@ -35,11 +41,13 @@ def test_spaces_follow_the_observation_spec(gym_env):
     assert obs_space["proprio"].shape == (PROPRIO_DIM,)
     assert obs_space["state"].shape == (STATE_DIM,)
     assert obs_space["state"].dtype == np.float32
+    assert set(obs_space) == {"proprio", "state"}  # the default mode: no privileged key
     assert gym_env.action_space.shape == (7,)
     assert np.all(gym_env.action_space.low == -1) and np.all(gym_env.action_space.high == 1)
     obs, info = gym_env.reset(seed=0)
     assert obs_space.contains(obs)
     assert info["step"] == 0 and not info["success"]
+    assert info["privileged"].shape == (PRIVILEGED_DIM,)
 
 
 def test_seeds_and_pinned_starts(gym_env):
@@ -50,10 +58,15 @@ def test_seeds_and_pinned_starts(gym_env):
     assert not np.array_equal(first["state"], other["state"])
 
     init = {"pos_offset": (0.002, 0.0, 0.0), "rot_offset_deg": (0.0, 0.0, 3.0)}
-    pinned_a, _ = gym_env.reset(seed=1, options={"init": init})
-    pinned_b, _ = gym_env.reset(seed=2, options={"init": InitialCondition.make(**init)})
-    np.testing.assert_allclose(pinned_a["state"], pinned_b["state"], atol=1e-6)
-    assert not np.allclose(pinned_a["state"], first["state"], atol=1e-4)
+    pinned_a, info_a = gym_env.reset(seed=1, options={"init": init})
+    pinned_b, info_b = gym_env.reset(seed=2, options={"init": InitialCondition.make(**init)})
+    np.testing.assert_allclose(pinned_a["proprio"], pinned_b["proprio"], atol=1e-6)
+    np.testing.assert_allclose(info_a["privileged"], info_b["privileged"], atol=1e-6)
+    assert not np.allclose(pinned_a["proprio"], first["proprio"], atol=1e-4)
+    # the state obs's pose is a seeded noisy estimate: the same start, seen with other noise
+    pose = slice(PROPRIO_DIM, PROPRIO_DIM + 6)
+    assert not np.allclose(pinned_a["state"][pose], pinned_b["state"][pose], atol=1e-3)
+    np.testing.assert_allclose(pinned_a["state"][pose], info_a["privileged"][pose], atol=0.3)
     with pytest.raises(ValueError, match=r"options\['init'\]: rot_offset_deg: expected 3"):
         gym_env.reset(options={"init": {"rot_offset_deg": (0.0, 3.0)}})
     with pytest.raises(ValueError, match="friction: expected one value or 5"):

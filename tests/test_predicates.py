@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from iil_jax.envs import InitialCondition
+from iil_jax.envs import PRIVILEGED_DIM, InitialCondition
 from iil_jax.envs.osc import quat_conj, quat_mul, quat_to_rotvec
 from iil_jax.installer import predicates as P
 from iil_jax.installer.predicates import Cues, InstallerConfig
@@ -96,11 +96,15 @@ def test_clearance_overlap_geometry(geom):
     )
 
 
-def test_state_obs_decodes_to_the_true_task_state(env, jit_env):
+def test_privileged_vector_decodes_to_the_true_task_state(env, jit_env):
+    """The installer's cues come from state.info['privileged'] in every obs mode: here the
+    default 'state' mode, whose observation has neither the exact pose nor the contact forces."""
     reset, step = jit_env
     init = InitialCondition.make(pos_offset=(0.001, -0.002, 0.003), rot_offset_deg=(1, -2, 3))
     state = step(reset(jax.random.key(0), init), jnp.array([0.2, 0, 0, 0, 0, 0, 1.0]))
-    c = P.cues_from_state_obs(state.obs["state"])
+    assert "privileged" not in state.obs and state.info["privileged"].shape == (PRIVILEGED_DIM,)
+    c = P.observe(env, state)
+    chex.assert_trees_all_equal(c, P.cues_from_privileged(state.info["privileged"]))
     pa = env.info.panel_qpos_adr
     np.testing.assert_allclose(
         c.pos_err, state.data.qpos[pa : pa + 3] - env.info.seat_pos, atol=1e-6
@@ -116,9 +120,14 @@ def test_state_obs_decodes_to_the_true_task_state(env, jit_env):
     np.testing.assert_allclose(
         jnp.linalg.norm(c.slip), state.metrics["env/suction_slip"], rtol=1e-4, atol=1e-7
     )
-    # the physics fallback (proprio / pixels modes) reads the same numbers
-    full = P.observe(env, state.replace(obs={"proprio": state.obs["proprio"]}))
-    chex.assert_trees_all_close(full, c, rtol=1e-4, atol=2e-5)
+    np.testing.assert_allclose(c.tcp_pos, state.obs["proprio"][14:17])
+    assert float(c.suction) == 1.0
+    # a batch (leading axis) decodes world by world
+    start = reset(jax.random.key(0), init)
+    both = jnp.stack([start.info["privileged"], state.info["privileged"]])
+    batch = P.observe_batch(env, state.replace(info={**state.info, "privileged": both}))
+    want = jax.tree.map(lambda *x: jnp.stack(x), P.observe(env, start), c)
+    chex.assert_trees_all_equal(batch, want)
 
 
 # ----------------------------------------------------------------------------- predicates

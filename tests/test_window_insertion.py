@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import re
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -9,9 +12,17 @@ import mujoco
 import numpy as np
 import pytest
 
-from iil_jax.envs import STATE_DIM, EnvConfig, InitialCondition, SceneConfig, WindowInsertionEnv
+from iil_jax.envs import (
+    PRIVILEGED_DIM,
+    PROPRIO_DIM,
+    STATE_DIM,
+    EnvConfig,
+    InitialCondition,
+    SceneConfig,
+    WindowInsertionEnv,
+)
 from iil_jax.envs import scene as scene_lib
-from iil_jax.envs.window_insertion import make_mj_data
+from iil_jax.envs.window_insertion import make_mj_data, wrench_features
 from tests import reference
 
 PUSH = jnp.array([1.0, 0, 0, 0, 0, 0, 1.0])  # full-speed push along the insertion axis, suction on
@@ -171,13 +182,128 @@ def test_same_key_same_trajectory(jit_env):
 def test_observation_shapes_and_values(env, jit_env):
     reset, _ = jit_env
     state = reset(jax.random.key(0), InitialCondition.make())
+    assert env.cfg.obs_mode == "state"  # the default
+    assert set(state.obs) == {"proprio", "state"}
     assert state.obs["proprio"].shape == (18,) and state.obs["state"].shape == (STATE_DIM,)
-    chex.assert_tree_all_finite(state.obs)
+    assert STATE_DIM == PROPRIO_DIM + 6 + 6 and PRIVILEGED_DIM == PROPRIO_DIM + 12 + 6 + 5
+    assert state.info["privileged"].shape == (PRIVILEGED_DIM,)
+    assert state.info["privileged"].dtype == jnp.float32
+    chex.assert_tree_all_finite((state.obs, state.info["privileged"]))
     # proprio = (q, qdot, suction-face position, g)
     np.testing.assert_allclose(state.obs["proprio"][:7], env.info.q_staging, atol=1e-4)
     assert float(state.obs["proprio"][17]) == 1.0
+    np.testing.assert_array_equal(state.obs["state"][:PROPRIO_DIM], state.obs["proprio"])
+    np.testing.assert_array_equal(state.info["privileged"][:PROPRIO_DIM], state.obs["proprio"])
     spec = env.observation_spec()
-    assert spec["state"][0] == (STATE_DIM,)
+    assert spec == {"proprio": ((PROPRIO_DIM,), jnp.float32), "state": ((STATE_DIM,), jnp.float32)}
+
+
+def _observe_as(env, state, key, **overrides):
+    """The observation and privileged vector of `state`'s data under another EnvConfig (another
+    obs mode or noise), without compiling another reset or step."""
+    other = WindowInsertionEnv(dataclasses.replace(env.cfg, **overrides))
+
+    def observe(data, attached, key):
+        dyn = other.arm_dynamics(data.qpos, data.qvel)
+        return other._observe(other._summarise(data, dyn, attached), data, dyn, key)
+
+    return jax.jit(observe)(state.data, state.info["attached"], key), other
+
+
+def test_observation_modes(env, jit_env):
+    """privileged: today's 41-D vector, exactly what the installer decodes; proprio: 18-D only;
+    state without noise: the true pose error in the privileged vector's scaling."""
+    reset, _ = jit_env
+    init = InitialCondition.make((0.002, -0.001, 0.003), (1.0, -2.0, 3.0))
+    state = reset(jax.random.key(0), init)
+    (obs, privileged), other = _observe_as(env, state, jax.random.key(1), obs_mode="privileged")
+    assert set(obs) == {"proprio", "privileged"}
+    assert other.observation_spec()["privileged"] == ((PRIVILEGED_DIM,), jnp.float32)
+    np.testing.assert_array_equal(obs["privileged"], privileged)
+    np.testing.assert_allclose(privileged, state.info["privileged"], rtol=1e-6, atol=1e-6)
+    (obs, _), other = _observe_as(env, state, jax.random.key(1), obs_mode="proprio")
+    assert set(obs) == set(other.observation_spec()) == {"proprio"}
+    (obs, _), _ = _observe_as(
+        env, state, jax.random.key(1), pose_noise_pos=0.0, pose_noise_rot_deg=0.0
+    )
+    p = PROPRIO_DIM
+    np.testing.assert_allclose(obs["state"][p : p + 6], privileged[p : p + 6], atol=1e-6)
+    np.testing.assert_allclose(obs["state"][p : p + 3], [-11.0 + 0.2, -0.1, 0.3], atol=1e-4)
+    np.testing.assert_allclose(obs["state"][p + 3 : p + 6], [0.2, -0.4, 0.6], atol=1e-5)
+
+
+def test_state_obs_pose_is_a_noisy_estimate(env, jit_env):
+    """The state obs holds the pose error to the seat only as a vision system would estimate it:
+    it differs from the true error by seeded i.i.d. Gaussian noise of the configured size, new
+    each step; it carries no per-surface force (its last 6 entries are the flange wrench)."""
+    reset, step = jit_env
+    init = InitialCondition.make((0.001, 0.002, -0.001), (0.5, -1.0, 2.0))
+    p, cfg = PROPRIO_DIM, env.cfg
+    scale = np.array([cfg.pose_noise_pos * 100.0] * 3 + [cfg.pose_noise_rot_deg / 5.0] * 3)
+    same = [reset(jax.random.key(3), init) for _ in range(2)]
+    np.testing.assert_array_equal(same[0].obs["state"], same[1].obs["state"])
+    errors = []
+    for seed in range(48):
+        state = reset(jax.random.key(seed), init)
+        # the same start from every key: only the estimate's noise differs
+        np.testing.assert_allclose(state.obs["proprio"], same[0].obs["proprio"], atol=1e-6)
+        truth = np.asarray(state.info["privileged"][p : p + 6])
+        errors.append(np.asarray(state.obs["state"][p : p + 6]) - truth)
+    errors = np.array(errors) / scale  # (48, 6) in units of the configured std
+    assert np.all(np.abs(errors).max(axis=0) > 0.5)  # every axis shows its noise
+    np.testing.assert_allclose(errors.std(axis=0).mean(), 1.0, atol=0.15)
+    np.testing.assert_allclose(errors.mean(axis=0), 0.0, atol=4.0 / np.sqrt(48))
+    assert len({tuple(e) for e in np.round(errors, 6)}) == 48  # no two keys alike
+    # and it is drawn afresh every step, the same way from the same state
+    hold = jnp.array([0, 0, 0, 0, 0, 0, 1.0])
+    a, b = step(same[0], hold), step(same[0], hold)
+    np.testing.assert_array_equal(a.obs["state"], b.obs["state"])
+    c = step(a, hold)
+    noise = [s.obs["state"][p : p + 6] - s.info["privileged"][p : p + 6] for s in (a, c)]
+    assert np.abs(np.asarray(noise[0] - noise[1]) / scale).max() > 0.5
+    # what follows the pose estimate is the flange wrench, nothing per surface
+    wrench = env.flange_wrench(a.data, env.arm_dynamics(a.data.qpos, a.data.qvel))
+    np.testing.assert_allclose(a.obs["state"][p + 6 :], wrench_features(wrench), atol=1e-5)
+
+
+def _c_flange_wrench(env, state):
+    """The flange wrench from MuJoCo C at `state` with the env's last torques:
+    (J J^T)^-1 J qfrc_constraint, J from mj_jacSite at the suction face."""
+    m, info = env.mj_model, env.info
+    d = make_mj_data(env, state)
+    d.ctrl[:] = np.asarray(state.data.ctrl)
+    mujoco.mj_forward(m, d)
+    jac_pos, jac_rot = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jac_pos, jac_rot, info.tcp_site)
+    jac = np.concatenate([jac_pos, jac_rot])[:, info.arm_dof_adr]
+    return np.linalg.solve(jac @ jac.T, jac @ d.qfrc_constraint[info.arm_dof_adr])
+
+
+def test_flange_wrench_matches_mujoco_c_and_the_panel_weight(env, jit_env):
+    reset, step = jit_env
+    wrench = jax.jit(lambda d: env.flange_wrench(d, env.arm_dynamics(d.qpos, d.qvel)))
+    state = reset(jax.random.key(0), InitialCondition.make((0.001, 0.002, -0.001), (1, 2, -3)))
+    # at reset: the same forward pass (pose, held by the controller) in MJX and in C
+    np.testing.assert_allclose(wrench(state.data), _c_flange_wrench(env, state), atol=0.01)
+    # held still in free space: the panel's weight, m g down, at its centre 30 mm ahead of the
+    # suction face
+    hold = jnp.array([0, 0, 0, 0, 0, 0, 1.0])
+    for _ in range(4):
+        state = step(state, hold)
+    weight = env.info.panel_mass * -env.mj_model.opt.gravity[2]
+    pa = env.info.panel_qpos_adr
+    lever = np.asarray(state.data.qpos[pa : pa + 3] - state.obs["proprio"][14:17])
+    assert np.linalg.norm(lever) == pytest.approx(env.info.grasp_offset, abs=1e-4)
+    expect = np.concatenate([[0, 0, -weight], np.cross(lever, [0, 0, -weight])])
+    np.testing.assert_allclose(wrench(state.data), expect, atol=0.05)
+    np.testing.assert_allclose(wrench(state.data), _c_flange_wrench(env, state), atol=0.05)
+    # jammed (5 deg yaw, pushed): ~230 N against the buck, within 2% of C's at the same state
+    state = reset(jax.random.key(0), InitialCondition.make((0, 0, 0), (0, 0, 5.0)))
+    for _ in range(10):
+        state = step(state, PUSH)
+    ours, ref = np.asarray(wrench(state.data)), _c_flange_wrench(env, state)
+    assert ours[0] < -150.0
+    np.testing.assert_allclose(ours, ref, atol=0.02 * np.linalg.norm(ref[:3]))
 
 
 def test_release_drops_the_panel(env, jit_env):
@@ -211,14 +337,16 @@ def test_diverged_world_is_flagged_and_never_nan(env, jit_env):
     "overrides, key",
     [
         ({"impl": "cuda"}, "env.impl"),
-        ({"obs_mode": "rgb"}, "env.obs_mode"),
+        ({"obs_mode": "rgb"}, "env.obs_mode='rgb'; allowed: state, privileged, proprio, pixels"),
+        ({"pose_noise_pos": -1e-4}, "env.pose_noise_pos"),
+        ({"pose_noise_rot_deg": -0.1}, "env.pose_noise_rot_deg"),
         ({"horizon": 0}, "env.horizon"),
         ({"scene": SceneConfig(clearance=-0.001)}, "env.scene.clearance"),
         ({"friction_low": 0.9}, "env.friction_low"),
     ],
 )
 def test_bad_config_is_rejected_naming_the_key(overrides, key):
-    with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+    with pytest.raises(ValueError, match=re.escape(key)):
         WindowInsertionEnv(EnvConfig(**overrides))
 
 

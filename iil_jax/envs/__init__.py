@@ -4,6 +4,7 @@ from iil_jax.envs.osc import OSCConfig
 from iil_jax.envs.scene import BUCK_SURFACES, SceneConfig
 from iil_jax.envs.window_insertion import (
     ACTION_DIM,
+    PRIVILEGED_DIM,
     PROPRIO_DIM,
     STATE_DIM,
     EnvConfig,
@@ -16,6 +17,7 @@ from iil_jax.envs.wrappers import BatchEnv
 __all__ = [
     "ACTION_DIM",
     "BUCK_SURFACES",
+    "PRIVILEGED_DIM",
     "PROPRIO_DIM",
     "STATE_DIM",
     "BatchEnv",

@@ -30,10 +30,19 @@ from iil_jax.envs.osc import quat_conj, quat_from_rotvec, quat_mul, quat_to_rotv
 
 ACTION_DIM = 7
 PROPRIO_DIM = 18  # q (7), qdot (7), suction-face position (3), suction state g (1)
-STATE_DIM = PROPRIO_DIM + 12 + 6 + len(scene.BUCK_SURFACES)
+# state mode: proprio, the estimated panel pose error to the seat (6), the flange wrench (6)
+STATE_DIM = PROPRIO_DIM + 6 + 6
+# privileged vector: proprio, exact pose error (6), panel velocities (6), slip on the cup (6),
+# normal force per buck surface (5). Always in State.info["privileged"] (what the installer sees);
+# the policy's observation only in privileged mode
+PRIVILEGED_DIM = PROPRIO_DIM + 12 + 6 + len(scene.BUCK_SURFACES)
 IMAGE_SHAPE = (128, 128, 3)  # wrist and side cameras, uint8 (pixels mode)
 CAMERAS = ("wrist", "side")  # obs keys of the pixels mode, named after the model's cameras
-OBS_MODES = ("state", "proprio", "pixels")
+# pixels: the paper's observation. state: what the robot could sense, standing in for pixels at
+# low cost. privileged: exact task state and per-surface forces, an ablation only. proprio: 18-D.
+OBS_MODES = ("state", "privileged", "proprio", "pixels")
+WRENCH_FORCE_SCALE = 10.0  # N: state-mode force features are sign(F) log1p(|F| / this)
+WRENCH_TORQUE_SCALE = 1.0  # N m: and torque features sign(T) log1p(|T| / this)
 IMPLS = ("jax", "warp")
 BATCH_MODES = ("auto", "vmap", "map")
 
@@ -47,7 +56,13 @@ class EnvConfig:
     impl: str = "jax"  # MJX implementation: "jax" (everywhere) or "warp" (NVIDIA GPU, faster)
     batch_mode: str = "auto"  # how worlds are batched: vmap on GPU, lax.map on CPU (measured:
     # vmapped MJX on XLA:CPU is ~80x slower than mapping single worlds)
-    obs_mode: str = "state"  # "state": privileged low-dim; "proprio": 18-D only; "pixels"
+    # "state": proprio, the panel pose as a vision system would estimate it (noisy) and the
+    # flange wrench from joint-torque sensing; "privileged": exact task state and per-surface
+    # forces (ablation); "proprio": 18-D only; "pixels": proprio and the two cameras (the paper's)
+    obs_mode: str = "state"
+    pose_noise_pos: float = 0.0003  # m std per axis, per step, of the state mode's estimate of
+    # the panel's position error to the seat (a fiducial-based vision estimate)
+    pose_noise_rot_deg: float = 0.2  # deg std per axis, per step, of its rotation-vector error
     num_envs: int = 4  # worlds stepped in lockstep by the batch wrapper
     control_dt: float = 0.1  # 10 Hz policy
     horizon: int = 600  # control steps (60 s)
@@ -100,7 +115,7 @@ class EnvConfig:
         for key in positive:
             if not getattr(self, key) > 0:
                 raise ValueError(f"env.{key} must be > 0, got {getattr(self, key)!r}")
-        for key in ("pos_noise", "rot_noise_deg"):
+        for key in ("pos_noise", "rot_noise_deg", "pose_noise_pos", "pose_noise_rot_deg"):
             if getattr(self, key) < 0:
                 raise ValueError(f"env.{key} must be >= 0, got {getattr(self, key)!r}")
         if not 0 <= self.friction_low <= self.friction_high:
@@ -255,8 +270,9 @@ class WindowInsertionEnv:
     def observation_spec(self) -> dict[str, tuple[tuple[int, ...], Any]]:
         """Shapes and dtypes of `State.obs` for this obs_mode."""
         spec = {"proprio": ((PROPRIO_DIM,), jnp.float32)}
-        if self.cfg.obs_mode == "state":
-            spec["state"] = ((STATE_DIM,), jnp.float32)
+        vector = {"state": STATE_DIM, "privileged": PRIVILEGED_DIM}
+        if self.cfg.obs_mode in vector:
+            spec[self.cfg.obs_mode] = ((vector[self.cfg.obs_mode],), jnp.float32)
         if self.cfg.obs_mode == "pixels":
             spec.update({name: (IMAGE_SHAPE, jnp.uint8) for name in CAMERAS})
         return spec
@@ -307,6 +323,9 @@ class WindowInsertionEnv:
         images=False (pixels mode): leave the camera images out of `obs`, for a caller that
         renders a whole batch at once (`BatchEnv`)."""
         key_init, key_next = jax.random.split(key)
+        # the observation noise draws from a stream of its own: the start, and the restarts the
+        # batch wrapper draws from `rng`, are the same whatever the obs mode and noise
+        key_obs, key_noise = jax.random.split(jax.random.fold_in(key, 1))
         if init is None:
             init = self.sample_initial_condition(key_init)
         info = self.info
@@ -318,24 +337,42 @@ class WindowInsertionEnv:
         pa = info.panel_qpos_adr
         qpos = qpos.at[pa : pa + 3].set(panel_pos).at[pa + 3 : pa + 7].set(panel_quat)
         m = self._world_model(init.friction)
-        data = self._step_template.replace(qpos=qpos)
-        data = mjx.forward(m, data)
+        dyn = self.arm_dynamics(qpos, self._template.qvel)  # mjx.forward keeps qpos and qvel
+        # the controller holds the start pose from the first instant, so the constraint forces
+        # of this forward pass (the flange wrench of the state obs) are those of a held panel
+        # rather than of an unactuated, falling arm; `step` sets its own torques every substep
+        hold = osc.osc_torque(
+            dyn,
+            q_arm,
+            jnp.zeros(ACTION_DIM),
+            dyn.tcp_pos,
+            dyn.tcp_quat,
+            jnp.asarray(info.q_staging),
+            jnp.ones(()),
+            self.cfg.osc,
+            info,
+            self._gravity,
+        )
+        ctrl = self._step_template.ctrl.at[:ACTION_DIM].set(hold)
+        data = mjx.forward(m, self._step_template.replace(qpos=qpos, ctrl=ctrl))
         attached = jnp.array(True)
-        dyn = self.arm_dynamics(data.qpos, data.qvel)
+        summary = self._summarise(data, dyn, attached)
+        obs, privileged = self._observe(summary, data, dyn, key_noise)
         state_info = {
             "step": jnp.zeros((), jnp.int32),
             "attached": attached,
             "friction": init.friction,
             "init": init,
             "rng": key_next,
+            "obs_rng": key_obs,
+            "privileged": privileged,
             "terminated": jnp.zeros(()),
             "truncated": jnp.zeros(()),
             "diverged": jnp.zeros(()),
             "success": jnp.zeros(()),
         }
-        summary = self._summarise(data, dyn, attached)
         zero = jnp.zeros(())
-        obs, metrics = self._observe(summary, data, dyn), self._metrics(summary, zero)
+        metrics = self._metrics(summary, zero)
         obs, metrics = self._render_into(obs, metrics, data.qpos, images)
         return State(
             data=data,
@@ -426,17 +463,20 @@ class WindowInsertionEnv:
         truncated = ~terminated & ((step_count >= c.horizon) | diverged)
         reward = success.astype(jnp.float32)
         f32 = lambda x: x.astype(jnp.float32)
+        key_obs, key_noise = jax.random.split(state.info["obs_rng"])
+        obs, privileged = self._observe(summary, new_data, new_dyn, key_noise)
+        obs = {k: jnp.where(diverged, state.obs[k], v) for k, v in obs.items()}
         new_info = {
             **state.info,
             "step": step_count,
             "attached": attached,
+            "obs_rng": key_obs,
+            "privileged": jnp.where(diverged, state.info["privileged"], privileged),
             "terminated": f32(terminated),
             "truncated": f32(truncated),
             "diverged": f32(diverged),
             "success": f32(success),
         }
-        obs = self._observe(summary, new_data, new_dyn)
-        obs = {k: jnp.where(diverged, state.obs[k], v) for k, v in obs.items()}
         # (a diverged world's data is its last finite state, so its images are those too)
         metrics = self._metrics(summary, f32(diverged))
         obs, metrics = self._render_into(obs, metrics, new_data.qpos, images)
@@ -517,9 +557,28 @@ class WindowInsertionEnv:
             obs = {**obs, **frames}
         return obs, {**metrics, "env/render_full": full.astype(jnp.float32)}
 
-    def _observe(self, s: dict, data: mjx.Data, dyn: osc.ArmDynamics) -> dict[str, jax.Array]:
-        """The vector observations (proprio, and state in state mode); images: _render_into."""
-        info = self.info
+    def flange_wrench(self, data: mjx.Data, dyn: osc.ArmDynamics) -> jax.Array:
+        """(6,) force (N) and torque (N m, about the suction face), world frame: the wrench the
+        held panel (and whatever it touches) exerts on the arm at the suction face, as the iiwa
+        estimates it from its joint-torque sensors, F = (J J^T)^-1 J tau_ext.
+
+        tau_ext is the arm's constraint torque `qfrc_constraint` (per world under either impl):
+        the suction weld's reaction (a wrench on the gripper body, so in the range of J^T and
+        recovered exactly), plus a joint-limit torque where a limit is reached. J (6, 7) is the
+        suction face's Jacobian. Holding the panel still in free space it reads m g down. The
+        stepped data's constraint torque is that of the last substep (2 ms old), as a sensor
+        sample would be."""
+        tau = data.qfrc_constraint[self.info.arm_dof_adr]
+        jac = dyn.jac
+        return jnp.linalg.solve(jac @ jac.T, jac @ tau)
+
+    def _observe(
+        self, s: dict, data: mjx.Data, dyn: osc.ArmDynamics, key: jax.Array
+    ) -> tuple[dict[str, jax.Array], jax.Array]:
+        """The vector observations of this obs_mode (images: _render_into), and the privileged
+        vector (PRIVILEGED_DIM,) the installer reads whatever the mode. `key` draws the state
+        mode's pose-estimate noise."""
+        info, c = self.info, self.cfg
         proprio = jnp.concatenate(
             [
                 data.qpos[info.arm_qpos_adr],
@@ -528,30 +587,39 @@ class WindowInsertionEnv:
                 s["attached"].astype(jnp.float32)[None],
             ]
         )
+        rot = osc.quat_to_mat(dyn.tcp_quat)
+        slip_vec = data.qpos[info.panel_qpos_adr : info.panel_qpos_adr + 3] - (
+            dyn.tcp_pos + rot[:, 2] * info.grasp_offset
+        )
+        rel = quat_mul(
+            data.qpos[info.panel_qpos_adr + 3 : info.panel_qpos_adr + 7],
+            quat_conj(dyn.tcp_quat),
+        )
+        privileged = jnp.concatenate(
+            [
+                proprio,
+                pose_features(s["pos_err"], s["rot_err"]),
+                s["lin_vel"],
+                s["ang_vel"],
+                slip_vec * 100.0,
+                quat_to_rotvec(rel) * (180.0 / jnp.pi) / 5.0,
+                jnp.log1p(s["surface_force"] / 10.0),  # per buck surface, compressed
+            ]
+        ).astype(jnp.float32)
         obs = {"proprio": proprio.astype(jnp.float32)}
-        if self.cfg.obs_mode == "state":
-            rot = osc.quat_to_mat(dyn.tcp_quat)
-            slip_vec = data.qpos[info.panel_qpos_adr : info.panel_qpos_adr + 3] - (
-                dyn.tcp_pos + rot[:, 2] * info.grasp_offset
+        if c.obs_mode == "privileged":
+            obs["privileged"] = privileged
+        elif c.obs_mode == "state":
+            # the pose a vision system would estimate: i.i.d. Gaussian error per axis, per step
+            key_pos, key_rot = jax.random.split(key)
+            pos = s["pos_err"] + c.pose_noise_pos * jax.random.normal(key_pos, (3,))
+            rot_err = s["rot_err"] + jnp.deg2rad(c.pose_noise_rot_deg) * jax.random.normal(
+                key_rot, (3,)
             )
-            rel = quat_mul(
-                data.qpos[info.panel_qpos_adr + 3 : info.panel_qpos_adr + 7],
-                quat_conj(dyn.tcp_quat),
-            )
-            state = jnp.concatenate(
-                [
-                    proprio,
-                    s["pos_err"] * 100.0,  # cm: errors of a few mm become O(0.1-1)
-                    s["rot_err"] * (180.0 / jnp.pi) / 5.0,  # in units of 5 deg
-                    s["lin_vel"],
-                    s["ang_vel"],
-                    slip_vec * 100.0,
-                    quat_to_rotvec(rel) * (180.0 / jnp.pi) / 5.0,
-                    jnp.log1p(s["surface_force"] / 10.0),  # per buck surface, compressed
-                ]
-            )
+            wrench = wrench_features(self.flange_wrench(data, dyn))
+            state = jnp.concatenate([proprio, pose_features(pos, rot_err), wrench])
             obs["state"] = state.astype(jnp.float32)
-        return obs
+        return obs, privileged
 
     def _metrics(self, s: dict, diverged: jax.Array) -> dict[str, jax.Array]:
         return {
@@ -566,6 +634,18 @@ class WindowInsertionEnv:
             "env/success": s["success"].astype(jnp.float32),
             "env/diverged": diverged,
         }
+
+
+def pose_features(pos_err: jax.Array, rot_err: jax.Array) -> jax.Array:
+    """(6,) pose error to the seat as observed: cm (errors of a few mm become O(0.1-1)) and the
+    rotation vector in units of 5 deg."""
+    return jnp.concatenate([pos_err * 100.0, rot_err * (180.0 / jnp.pi) / 5.0])
+
+
+def wrench_features(wrench: jax.Array) -> jax.Array:
+    """(6,) [force, torque] -> sign-preserving log1p(|x| / scale): O(1) from a few N to ~1 kN."""
+    scale = jnp.array([WRENCH_FORCE_SCALE] * 3 + [WRENCH_TORQUE_SCALE] * 3)
+    return jnp.sign(wrench) * jnp.log1p(jnp.abs(wrench) / scale)
 
 
 def contact_summary(data: mjx.Data, info: scene.SceneInfo) -> tuple[jax.Array, jax.Array]:

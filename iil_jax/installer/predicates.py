@@ -3,13 +3,14 @@
 Everything here is a pure function of small arrays, so it vmaps over worlds and is cheap to test
 on hand-made states. The flow per control step is
 
-    cues = observe(env, state)                       # (from the 'state' obs, or from the physics)
+    cues = observe(env, state)                       # (from state.info['privileged'])
     fired = evaluate(cfg, geom, cues, memory)        # dict of bool predicates
     memory = update_memory(cfg, geom, memory, cues)  # after the step: carried history
 
 Cues are what a human installer sees standing next to the cell (the panel's pose relative to the
 opening, how it moves, whether it slides on the cup, which jamb it presses on); they are the
-privileged low-dimensional quantities of the env's 'state' observation, in SI units.
+env's privileged vector (`state.info['privileged']`, in every obs mode: the policy may see much
+less), decoded to SI units.
 
 Geometry of "clearance" (see `clearance_overlap`, `clearance_excess`): the seated panel spans
 (t/2, w/2, w/2) about the seat along (x = insertion axis, y, z); the opening admits |y|, |z| <= a =
@@ -29,8 +30,12 @@ import numpy as np
 from flax import struct
 
 from iil_jax.envs import osc
-from iil_jax.envs.window_insertion import PROPRIO_DIM, STATE_DIM, State, WindowInsertionEnv
-from iil_jax.envs.wrappers import resolve_batch_mode
+from iil_jax.envs.window_insertion import (
+    PRIVILEGED_DIM,
+    PROPRIO_DIM,
+    State,
+    WindowInsertionEnv,
+)
 
 PREDICATES = (
     "clearance_loss",
@@ -246,8 +251,9 @@ class Cues:
         return geom.full_depth + self.pos_err[..., 0]
 
 
-def cues_from_state_obs(x: jax.Array) -> Cues:
-    """Decodes the env's (41,) 'state' observation (layout: window_insertion._observe)."""
+def cues_from_privileged(x: jax.Array) -> Cues:
+    """Decodes the env's privileged vector (..., PRIVILEGED_DIM) (layout: WindowInsertionEnv
+    ._observe): `state.info['privileged']`, and the observation of obs_mode='privileged'."""
     p = PROPRIO_DIM
     deg5 = jnp.deg2rad(5.0)
     return Cues(
@@ -259,44 +265,40 @@ def cues_from_state_obs(x: jax.Array) -> Cues:
         ang_vel=x[..., p + 9 : p + 12],
         slip=x[..., p + 12 : p + 15] / 100.0,
         slip_rot=x[..., p + 15 : p + 18] * deg5,
-        surface_force=10.0 * jnp.expm1(x[..., p + 18 : STATE_DIM]),
+        surface_force=10.0 * jnp.expm1(x[..., p + 18 : PRIVILEGED_DIM]),
     )
+
+
+# its name from when the privileged vector was the 'state' observation
+cues_from_state_obs = cues_from_privileged
+
+
+def privileged_vector(state: State) -> jax.Array:
+    """The privileged vector (..., PRIVILEGED_DIM) of a state (single or batched)."""
+    if "privileged" in state.info:
+        return state.info["privileged"]
+    # a hand-made stand-in for the env (tests' kinematic batch env) that still carries the
+    # privileged layout as its 'state' observation, as the env did before the state mode
+    legacy = state.obs.get("state")
+    if legacy is None or legacy.shape[-1] != PRIVILEGED_DIM:
+        raise KeyError(
+            "state.info has no 'privileged' vector (WindowInsertionEnv.reset/step put it there)"
+        )
+    return legacy
 
 
 def observe(env: WindowInsertionEnv, state: State) -> Cues:
-    """Cues of one world. Reads the 'state' observation when the env emits it; otherwise (proprio
-    or pixels modes, where the installer still sees the scene) recomputes it from the physics."""
-    if "state" in state.obs:
-        return cues_from_state_obs(state.obs["state"])
-    info = env.info
-    dyn = env.arm_dynamics(state.data.qpos, state.data.qvel)
-    s = env._summarise(state.data, dyn, state.info["attached"])
-    pa = info.panel_qpos_adr
-    rot = osc.quat_to_mat(dyn.tcp_quat)
-    rel = osc.quat_mul(state.data.qpos[pa + 3 : pa + 7], osc.quat_conj(dyn.tcp_quat))
-    return Cues(
-        tcp_pos=dyn.tcp_pos,
-        suction=s["attached"].astype(jnp.float32),
-        pos_err=s["pos_err"],
-        rot_err=s["rot_err"],
-        lin_vel=s["lin_vel"],
-        ang_vel=s["ang_vel"],
-        slip=state.data.qpos[pa : pa + 3] - (dyn.tcp_pos + rot[:, 2] * info.grasp_offset),
-        slip_rot=osc.quat_to_rotvec(rel),
-        surface_force=s["surface_force"],
-    )
+    """Cues of one world, from the privileged vector the env keeps in `state.info` (any obs
+    mode, any MJX impl)."""
+    del env  # the cues are the state's own; kept for callers that pass the env
+    return cues_from_privileged(privileged_vector(state))
 
 
 def observe_batch(env: WindowInsertionEnv, state: State, batch_mode: str = "auto") -> Cues:
-    """Cues of a batch of worlds (leaves (B, ...)). From the 'state' observation this is a pure
-    slice of the batched arrays (any MJX impl); otherwise `observe` is mapped over the worlds,
-    which needs per-world data (the JAX impl; Warp shares some buffers across worlds, so use
-    obs_mode='state' there)."""
-    if "state" in state.obs:
-        return cues_from_state_obs(state.obs["state"])
-    if resolve_batch_mode(batch_mode) == "vmap":
-        return jax.vmap(lambda s: observe(env, s))(state)
-    return jax.lax.map(lambda s: observe(env, s), state)
+    """Cues of a batch of worlds (leaves (B, ...)): a slice of the batched privileged vectors,
+    so it needs no per-world physics and works under Warp's shared buffers too."""
+    del env, batch_mode
+    return cues_from_privileged(privileged_vector(state))
 
 
 # ----------------------------------------------------------------------------- geometry
