@@ -21,8 +21,9 @@ from iil_jax.envs import (
     SceneConfig,
     WindowInsertionEnv,
 )
+from iil_jax.envs import osc as osc_lib
 from iil_jax.envs import scene as scene_lib
-from iil_jax.envs.window_insertion import make_mj_data, wrench_features
+from iil_jax.envs.window_insertion import is_success, make_mj_data, wrench_features
 from tests import reference
 
 PUSH = jnp.array([1.0, 0, 0, 0, 0, 0, 1.0])  # full-speed push along the insertion axis, suction on
@@ -304,6 +305,26 @@ def test_flange_wrench_matches_mujoco_c_and_the_panel_weight(env, jit_env):
     ours, ref = np.asarray(wrench(state.data)), _c_flange_wrench(env, state)
     assert ours[0] < -150.0
     np.testing.assert_allclose(ours, ref, atol=0.02 * np.linalg.norm(ref[:3]))
+
+
+@pytest.mark.parametrize("angle_deg, seated", [(17.0, True), (19.0, False)])
+def test_success_needs_the_rotation_angle_within_arccos_success_cos(angle_deg, seated):
+    """success_cos bounds the cosine of the rotation angle (0.95: 18.2 deg), not the quaternion
+    dot product (cos of half the angle, which admitted 36 deg)."""
+    cfg = EnvConfig()
+    seat = osc_lib.quat_from_rotvec(jnp.array([0.1, -0.2, 0.3]))
+    axis = jnp.array([1.0, 2.0, -0.5]) / np.linalg.norm([1.0, 2.0, -0.5])
+    turn = osc_lib.quat_from_rotvec(jnp.deg2rad(angle_deg) * axis)
+    quat = osc_lib.quat_mul(turn, seat)
+    ok = dict(pos_err=jnp.array([0.001, 0.0, -0.001]), lin_vel=jnp.array([0.0, 0.005, 0.0]))
+    assert bool(is_success(cfg, quat=quat, seat_quat=seat, **ok)) is seated
+    assert bool(is_success(cfg, quat=-quat, seat_quat=seat, **ok)) is seated  # q ~ -q
+    assert bool(is_success(cfg, quat=seat, seat_quat=seat, **ok))
+    # the other conditions: 2.5 mm off, or 1.1 cm/s
+    off = {**ok, "pos_err": jnp.array([0.0025, 0.0, 0.0])}
+    assert not bool(is_success(cfg, quat=seat, seat_quat=seat, **off))
+    moving = {**ok, "lin_vel": jnp.array([0.011, 0.0, 0.0])}
+    assert not bool(is_success(cfg, quat=seat, seat_quat=seat, **moving))
 
 
 def test_release_drops_the_panel(env, jit_env):

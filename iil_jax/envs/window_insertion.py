@@ -73,7 +73,7 @@ class EnvConfig:
     friction_low: float = 0.4  # per-surface Coulomb friction ~ U[low, high]
     friction_high: float = 0.8
     success_pos_tol: float = 0.002  # m, panel centre to seat
-    success_cos: float = 0.95  # |<q_panel, q_seat>|
+    success_cos: float = 0.95  # cos of the panel's rotation angle from the seat (18.2 deg)
     success_speed: float = 0.01  # m/s, panel centre
     slip_limit: float = 0.005  # m of cup-panel slip beyond which suction is lost
     slip_limit_rot_deg: float = 5.0  # deg of cup-panel slip beyond which suction is lost
@@ -514,17 +514,12 @@ class WindowInsertionEnv:
         axial = jnp.dot(pos_err, axis)
         lateral = jnp.linalg.norm(pos_err - axial * axis)
         rot_err = quat_to_rotvec(quat_mul(quat, quat_conj(seat_quat)))
-        cos_sim = jnp.abs(jnp.dot(quat, seat_quat))
         # free joint: linear velocity in world frame, angular velocity in the body frame
         lin_vel = data.qvel[va : va + 3]
         ang_vel = osc.quat_to_mat(quat) @ data.qvel[va + 3 : va + 6]
         slip_pos, slip_rot = self._slip(data, dyn)
         surface_force, penetration = contact_summary(data, info)
-        success = (
-            (jnp.linalg.norm(pos_err) < c.success_pos_tol)
-            & (cos_sim > c.success_cos)
-            & (jnp.linalg.norm(lin_vel) < c.success_speed)
-        )
+        success = is_success(c, pos_err, quat, seat_quat, lin_vel)
         return {
             "pos_err": pos_err,
             "rot_err": rot_err,
@@ -634,6 +629,21 @@ class WindowInsertionEnv:
             "env/success": s["success"].astype(jnp.float32),
             "env/diverged": diverged,
         }
+
+
+def is_success(
+    cfg: EnvConfig, pos_err: jax.Array, quat: jax.Array, seat_quat: jax.Array, lin_vel: jax.Array
+) -> jax.Array:
+    """The success test (Table 1): the panel centre within `success_pos_tol` of the seat, the
+    cosine of its rotation angle from the seat above `success_cos`, and its centre slower than
+    `success_speed`. For unit quaternions |<q, q_seat>| = cos(theta / 2), so the angle's cosine
+    is cos(theta) = 2 <q, q_seat>^2 - 1 (0.95: 18.2 deg)."""
+    cos_angle = 2.0 * jnp.dot(quat, seat_quat) ** 2 - 1.0
+    return (
+        (jnp.linalg.norm(pos_err) < cfg.success_pos_tol)
+        & (cos_angle > cfg.success_cos)
+        & (jnp.linalg.norm(lin_vel) < cfg.success_speed)
+    )
 
 
 def pose_features(pos_err: jax.Array, rot_err: jax.Array) -> jax.Array:
