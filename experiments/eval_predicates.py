@@ -96,7 +96,9 @@ def load_rollout(path: Path) -> dict:
     z = dict(np.load(path))
     rec = {k: z[k] for k in ("live", "seated", "steps", "hazard", "max_contact_force")}
     rec["cues"] = P.Cues(**{f.name: z[f"cues.{f.name}"] for f in dataclasses.fields(P.Cues)})
-    rec["hazard_kind"] = {k.split(".", 1)[1]: v for k, v in z.items() if k.startswith("hazard_kind.")}
+    rec["hazard_kind"] = {
+        k.split(".", 1)[1]: v for k, v in z.items() if k.startswith("hazard_kind.")
+    }
     return rec
 
 
@@ -110,18 +112,26 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--settings", default=",".join(SETTINGS), help="names in SETTINGS")
     p.add_argument(
-        "--try", dest="tries", action="append", default=[], metavar="NAME:KEY=V,KEY=V",
+        "--try",
+        dest="tries",
+        action="append",
+        default=[],
+        metavar="NAME:KEY=V,KEY=V",
         help="an extra setting: InstallerConfig overrides on top of the default",
     )
     p.add_argument("--sharing", action="store_true", help="also measure takeover rates")
     p.add_argument("--sharing-steps", type=int, default=300)
     p.add_argument("--out", default=None, help="JSON file for the full results")
     p.add_argument(
-        "--save-rollouts", default=None, metavar="DIR",
+        "--save-rollouts",
+        default=None,
+        metavar="DIR",
         help="also save each pilot's recorded rollout (cues, hazards) as DIR/<pilot>.npz",
     )
     p.add_argument(
-        "--load-rollouts", default=None, metavar="DIR",
+        "--load-rollouts",
+        default=None,
+        metavar="DIR",
         help="judge rollouts saved by --save-rollouts instead of rolling (no physics)",
     )
     args = p.parse_args()
@@ -183,11 +193,12 @@ def main() -> None:
             if args.sharing:
                 sharing = ControlSharing(Installer.make(env, watch), benv)
                 t1 = time.perf_counter()
-                shared = jax.device_get(
-                    jax.jit(lambda k, s=sharing: judge.shared_rollout(s, pilot, k, args.sharing_steps))(
-                        key_share
+                shared_run = jax.jit(
+                    lambda k, s=sharing, pilot=pilot: judge.shared_rollout(
+                        s, pilot, k, args.sharing_steps
                     )
-                )  # fmt: skip
+                )
+                shared = jax.device_get(shared_run(key_share))
                 done = shared["done"]
                 row["sharing"] = {
                     "intervention_rate": float(shared["intervened"].mean()),

@@ -174,6 +174,7 @@ class RunLogger:
 
         elapsed = self._elapsed()
         eta = elapsed / max(epoch, 1) * (total - epoch)
+
         def pct(key: str) -> str:
             v = mean(key) if all(key in r for r in rows) else math.nan
             return "   n/a" if math.isnan(v) else f"{v:6.1%}"  # n/a: no episode ended

@@ -140,9 +140,7 @@ def _pure_phases(cfg: config_lib.Config) -> types.SimpleNamespace:
         }
         return offline, stats
 
-    def collect(
-        agent, buffer, collector: Collector, key: jax.Array, steps: int, share_on, active
-    ):
+    def collect(agent, buffer, collector: Collector, key: jax.Array, steps: int, share_on, active):
         """`active` (<= `steps`) lockstep control steps: the agent's chunks, the installer's
         takeovers, inserts. Records are (steps, B); those past `active` are zeros.
 
@@ -531,7 +529,7 @@ def run(
             )  # fmt: skip
         env_steps += b * active
         out, info = jax.device_get((out, info))
-        out = jax.tree.map(lambda x: x[:active], out)  # the steps this epoch took
+        out = jax.tree.map(lambda x, n=active: x[:n], out)  # the steps this epoch took
         rate = b * active / (time.perf_counter() - t0)
         t_update = time.perf_counter() - t0 - t_collect  # with the metrics' transfer
         memory = device_memory()

@@ -69,9 +69,7 @@ def expert_pilot(installer: E.Installer, action_noise: float = 0.0) -> Pilot:
         cues = P.observe_batch(installer.env, state, mode)
         key_act, key_noise = jax.random.split(key)
         keys = jax.random.split(key_act, cues.suction.shape[0])
-        action, mem = jax.vmap(lambda c, k, m: E.expert_policy(cfg, geom, c, k, m))(
-            cues, keys, mem
-        )
+        action, mem = jax.vmap(lambda c, k, m: E.expert_policy(cfg, geom, c, k, m))(cues, keys, mem)
         if action_noise:
             noise = action_noise * jax.random.normal(key_noise, action.shape)
             action = jnp.clip(action + noise.at[:, 6].set(0.0), -1.0, 1.0)
