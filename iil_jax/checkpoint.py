@@ -14,10 +14,22 @@ Typed PRNG keys are stored as their raw ``uint32`` data and re-wrapped on restor
 array handlers take plain arrays). Restoring needs the abstract structure of the state, which the
 trainer builds from the saved config with ``jax.eval_shape``, so a checkpoint from a different
 config or code version fails with a message naming what does not match, never a silent reshape.
+
+A *policy directory* (`save_policy` / `load_policy`) is the agent alone, for acting and
+evaluation without the trainer:
+
+    meta.json   format, method, agent kind, the resolved config, and where the agent came from
+    agent/      the agent pytree of one seed (Orbax StandardSave, keys as raw uint32 data)
+
+It is restored against ``jax.eval_shape`` of the agent class's own ``create`` on the env's
+observation spec, so loading builds no replay buffer, batched env state or Stage I program.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +40,10 @@ from mujoco import mjx
 
 FORMAT_VERSION = 1
 CHECKPOINT_DIR = "checkpoints"
+POLICY_FORMAT = "iil_jax.policy/1"
+POLICY_META = "meta.json"
+POLICY_AGENT = "agent"
+EXPORT_JAX_DIR = "jax"  # where `python -m iil_jax.export` puts the policy directory
 
 
 class CheckpointError(RuntimeError):
@@ -249,6 +265,171 @@ def restore_agent(path: str | Path, step: int | None = None) -> tuple[Any, Any]:
         cfg = config_lib.build_config(meta["config"])
     except (KeyError, config_lib.ConfigError) as e:
         raise CheckpointError(f"{path}: the saved config is not valid for this version: {e}") from e
-    abstract_agent, _ = train.abstract_train_state(cfg, len(meta.get("seeds", [0])))
+    # the agent's shapes do not depend on the physics backend: trace them under impl=jax, which
+    # needs neither Warp nor a GPU (a warp-trained run restores on a CPU)
+    abstract_cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, impl="jax"))
+    abstract_agent, _ = train.abstract_train_state(abstract_cfg, len(meta.get("seeds", [0])))
     agent, _, _ = restore(root, abstract_agent, None, step)
+    return cfg, agent
+
+
+# ---------------------------------------------------------------------------------- policies
+def agent_class(kind: str) -> type:
+    """The agent class of `config.METHODS[...]['agent']` (the same table as `train.AGENTS`,
+    which this module cannot import: train imports checkpoint)."""
+    from iil_jax.agents import FlowBCAgent, QCFQLAgent, SACAgent
+
+    return {"qc_fql": QCFQLAgent, "sac": SACAgent, "flow_bc": FlowBCAgent}[kind]
+
+
+def abstract_policy(cfg: Any) -> Any:
+    """Shapes and dtypes of one seed's agent for `cfg`: ``jax.eval_shape`` of its class's
+    ``create`` on a batch of one observation of the env's spec (nothing compiles or runs)."""
+    from iil_jax.envs import ACTION_DIM, WindowInsertionEnv
+
+    # the observation spec depends on obs_mode alone; impl=jax builds without Warp or a GPU
+    env = WindowInsertionEnv(dataclasses.replace(cfg.env, impl="jax"))
+    example = {
+        k: jax.ShapeDtypeStruct((1, *shape), dtype)
+        for k, (shape, dtype) in env.observation_spec().items()
+    }
+    cls = agent_class(cfg.method["agent"])
+
+    def create(key, obs):
+        return cls.create(key, obs, ACTION_DIM, cfg.agent)
+
+    return jax.eval_shape(create, jax.random.key(0), example)
+
+
+def policy_dir(path: str | Path) -> Path | None:
+    """The policy directory `path` is (``meta.json`` + ``agent/``) or holds as ``jax/`` (an
+    export directory), else None."""
+    path = Path(path)
+    for d in (path, path / EXPORT_JAX_DIR):
+        if (d / POLICY_META).is_file():
+            return d
+    return None
+
+
+def save_policy(
+    directory: str | Path, cfg: Any, agent: Any, info: dict[str, Any] | None = None
+) -> Path:
+    """Writes one seed's `agent` and its config `cfg` as a policy directory; returns it.
+
+    `info` (JSON-ready: e.g. the run, epoch, env steps and seed it came from) is kept in
+    ``meta.json``. A seed sweep's agent is refused: slice one seed first
+    (``jax.tree.map(lambda x: x[i], agent)``). An existing policy directory is replaced (the new
+    one is written beside it and moved in when complete); any other existing, non-empty
+    directory is refused."""
+    import orbax.checkpoint as ocp
+
+    from iil_jax import config as config_lib
+
+    directory = Path(directory).absolute()
+    kind = cfg.method["agent"]
+    cls = agent_class(kind)
+    if not isinstance(agent, cls):
+        raise CheckpointError(
+            f"{directory}: method {cfg.train.method!r} acts with a {cls.__name__}, got a "
+            f"{type(agent).__name__}"
+        )
+    if agent.config != cfg.agent:
+        raise CheckpointError(f"{directory}: the agent's own config differs from cfg.agent")
+    abstract = raw_abstract(abstract_policy(cfg))
+    raw = to_raw(agent)
+    got, want = jax.tree.leaves(raw), jax.tree.leaves(abstract)
+    if len(got) == len(want) and all(
+        np.ndim(g) == len(w.shape) + 1 and np.shape(g)[1:] == w.shape
+        for g, w in zip(got, want, strict=True)
+    ):
+        raise CheckpointError(
+            f"{directory}: the agent holds a sweep of {np.shape(got[0])[0]} seeds; save one "
+            "seed's agent (jax.tree.map(lambda x: x[i], agent))"
+        )
+    _check_shapes(raw, abstract, "agent", directory)
+    if directory.exists() and any(directory.iterdir()) and policy_dir(directory) != directory:
+        raise CheckpointError(f"{directory}: exists and is not a policy directory; not replaced")
+    meta = {
+        "format": POLICY_FORMAT,
+        "method": cfg.train.method,
+        "agent": kind,
+        "agent_step": int((agent.policy if kind == "flow_bc" else agent).step),
+        **(info or {}),
+        "config": config_lib.to_dict(cfg),
+    }
+    staging = directory.with_name(directory.name + ".partial")
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    with ocp.StandardCheckpointer() as ckptr:
+        ckptr.save(staging / POLICY_AGENT, raw)
+        ckptr.wait_until_finished()
+    (staging / POLICY_META).write_text(json.dumps(meta, indent=1) + "\n")
+    if directory.exists():
+        shutil.rmtree(directory)
+    staging.rename(directory)
+    return directory
+
+
+def read_policy_meta(path: str | Path) -> dict[str, Any]:
+    """``meta.json`` of a policy directory (or of an export directory's ``jax/``)."""
+    path = Path(path)
+    d = policy_dir(path)
+    if d is None:
+        raise CheckpointError(
+            f"{path / POLICY_META}: missing; a policy directory holds {POLICY_META} and "
+            f"{POLICY_AGENT}/ (checkpoint.save_policy, or {EXPORT_JAX_DIR}/ of an export)"
+        )
+    file = d / POLICY_META
+    try:
+        meta = json.loads(file.read_text())
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"{file}: unreadable ({e})") from e
+    if not isinstance(meta, dict) or meta.get("format") != POLICY_FORMAT:
+        got = meta.get("format") if isinstance(meta, dict) else None
+        raise CheckpointError(
+            f"{file}: policy format {got!r}, this version of iil_jax reads {POLICY_FORMAT!r}"
+        )
+    return meta
+
+
+def load_policy(path: str | Path) -> tuple[Any, Any]:
+    """(config, agent) of a policy directory, or of an export directory's ``jax/``.
+
+    Raises CheckpointError naming the file that is missing, corrupt or does not match."""
+    import orbax.checkpoint as ocp
+
+    from iil_jax import config as config_lib
+
+    meta = read_policy_meta(path)
+    d = policy_dir(path)
+    file, agent_dir = d / POLICY_META, d / POLICY_AGENT
+    try:
+        cfg = config_lib.build_config(meta["config"])
+    except (KeyError, TypeError, config_lib.ConfigError) as e:
+        raise CheckpointError(f"{file}: the saved config is not valid for this version: {e}") from e
+    if not agent_dir.is_dir():
+        raise CheckpointError(f"{agent_dir}: missing (a partial policy directory?)")
+    abstract = abstract_policy(cfg)
+    ckptr = ocp.StandardCheckpointer()
+    try:
+        saved = ckptr.metadata(agent_dir)
+        saved = getattr(saved, "item_metadata", saved)
+    except Exception as e:
+        raise CheckpointError(f"{agent_dir}: unreadable ({str(e).splitlines()[0]})") from e
+    if saved is None or not _flat_shapes(getattr(saved, "tree", saved)):
+        raise CheckpointError(f"{agent_dir}: unreadable (its array metadata is missing or corrupt)")
+    _check_shapes(saved, raw_abstract(abstract), "agent", agent_dir)
+    try:
+        raw = ckptr.restore(agent_dir, raw_abstract(abstract))
+    except Exception as e:
+        raise CheckpointError(
+            f"{agent_dir}: could not be restored ({str(e).splitlines()[0]})"
+        ) from e
+    agent = from_raw(raw, abstract)
+    if not all(
+        np.isfinite(np.asarray(x)).all()
+        for x in jax.tree.leaves(raw)
+        if np.issubdtype(np.asarray(x).dtype, np.floating)
+    ):
+        raise CheckpointError(f"{agent_dir}: holds non-finite values (corrupt)")
     return cfg, agent

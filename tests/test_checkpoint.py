@@ -1,8 +1,12 @@
 """Orbax checkpoints: exact round trips, and clear errors for missing, partial, corrupt or
-mismatched checkpoints (no environment involved: these run in seconds)."""
+mismatched checkpoints (no environment involved: these run in seconds). Policy directories
+(`save_policy` / `load_policy`): the agent alone, restored without the trainer (an env is built
+for its observation spec, nothing of MJX compiles)."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import shutil
 
 import jax
@@ -14,6 +18,8 @@ from flax import struct
 from mujoco import mjx
 
 from iil_jax import checkpoint as ckpt
+from iil_jax import config as config_lib
+from iil_jax.envs import ACTION_DIM, WindowInsertionEnv
 
 
 def _state(width=3):
@@ -160,3 +166,107 @@ def test_mjx_data_of_each_impl_round_trips(tmp_path, impl):
     data = mjx.make_data(m, impl=impl)
     data = data.replace(qpos=data.qpos + 0.5)
     _assert_round_trip(tmp_path, {**_state(), "data": data})
+
+
+# ---------------------------------------------------------------------------------- policies
+SMALL = ["agent.actor_hidden_dims=[32,32]", "agent.critic_hidden_dims=[32,32]", "agent.horizon=4"]
+
+
+@pytest.fixture(scope="module")
+def policy():
+    """(config, a freshly created QC-FQL agent of it): one seed, as `create` makes it."""
+    cfg = config_lib.load_config(None, SMALL)
+    spec = WindowInsertionEnv(cfg.env).observation_spec()
+    example = {k: jnp.zeros((1, *shape), dtype) for k, (shape, dtype) in spec.items()}
+    cls = ckpt.agent_class(cfg.method["agent"])
+    agent = jax.jit(lambda key: cls.create(key, example, ACTION_DIM, cfg.agent))(jax.random.key(3))
+    return cfg, agent, example
+
+
+@jax.jit
+def _act(agent, obs, key):
+    return agent.sample_actions(obs, key)
+
+
+def test_policy_round_trip_acts_as_the_saved_agent(policy, tmp_path):
+    cfg, agent, example = policy
+    d = ckpt.save_policy(tmp_path / "policy", cfg, agent, {"run": "r", "epoch": 7, "seed": 3})
+    assert sorted(p.name for p in d.iterdir()) == [ckpt.POLICY_AGENT, ckpt.POLICY_META]
+    meta = json.loads((d / ckpt.POLICY_META).read_text())
+    assert meta["format"] == ckpt.POLICY_FORMAT and meta["method"] == "qc_fql"
+    assert meta["epoch"] == 7 and meta["config"] == config_lib.to_dict(cfg)
+    restored_cfg, restored = ckpt.load_policy(d)
+    assert restored_cfg == cfg and type(restored) is type(agent)
+    for a, b in zip(
+        jax.tree.leaves(ckpt.to_raw(restored)), jax.tree.leaves(ckpt.to_raw(agent)), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+    obs = jax.tree.map(lambda x: jnp.linspace(-1, 1, x.size).reshape(x.shape), example)
+    key = jax.random.key(11)
+    np.testing.assert_array_equal(_act(restored, obs, key), _act(agent, obs, key))
+    # an export directory holds it as jax/; saving again replaces it
+    export_dir = tmp_path / "export"
+    ckpt.save_policy(export_dir / ckpt.EXPORT_JAX_DIR, cfg, agent)
+    ckpt.save_policy(export_dir / ckpt.EXPORT_JAX_DIR, cfg, agent)
+    assert ckpt.policy_dir(export_dir) == export_dir / ckpt.EXPORT_JAX_DIR
+    assert ckpt.load_policy(export_dir)[0] == cfg
+    assert not list(tmp_path.glob("**/*.partial"))
+
+
+def test_policy_save_refuses_a_sweep_and_foreign_directories(policy, tmp_path):
+    cfg, agent, _ = policy
+    sweep = jax.tree.map(lambda x: jnp.stack([x, x]), agent)
+    with pytest.raises(ckpt.CheckpointError, match="sweep of 2 seeds"):
+        ckpt.save_policy(tmp_path / "p", cfg, sweep)
+    other = dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent, alpha=1.0))
+    with pytest.raises(ckpt.CheckpointError, match=r"differs from cfg\.agent"):
+        ckpt.save_policy(tmp_path / "p", other, agent)
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "keep.txt").write_text("mine")
+    with pytest.raises(ckpt.CheckpointError, match="not a policy directory"):
+        ckpt.save_policy(tmp_path / "notes", cfg, agent)
+    assert (tmp_path / "notes" / "keep.txt").read_text() == "mine"
+
+
+def test_policy_load_names_the_missing_corrupt_or_mismatched_file(policy, tmp_path):
+    cfg, agent, _ = policy
+    d = tmp_path / "policy"
+    meta_file, agent_dir = d / ckpt.POLICY_META, d / ckpt.POLICY_AGENT
+
+    def refused(match: str | None, named) -> None:
+        with pytest.raises(ckpt.CheckpointError, match=match) as e:
+            ckpt.load_policy(d)
+        assert str(named) in str(e.value), str(e.value)
+
+    refused("missing", d / ckpt.POLICY_META)  # nothing there
+    ckpt.save_policy(d, cfg, agent)
+    shutil.rmtree(agent_dir)
+    refused("missing", agent_dir)
+    ckpt.save_policy(d, cfg, agent)
+    meta_file.write_text("{not json")
+    refused("unreadable", meta_file)
+    ckpt.save_policy(d, cfg, agent)
+    meta = json.loads(meta_file.read_text())
+    meta_file.write_text(json.dumps({**meta, "format": "iil_jax.policy/99"}))
+    refused("policy format", meta_file)
+    # written by another config: the saved networks are narrower than the config says
+    wide = {**meta, "config": {**meta["config"], "agent": {**meta["config"]["agent"]}}}
+    wide["config"]["agent"]["actor_hidden_dims"] = [64, 64]
+    meta_file.write_text(json.dumps(wide))
+    refused("this config builds", agent_dir)
+    bad = {**meta, "config": {**meta["config"], "env": {"num_envs": "many"}}}
+    meta_file.write_text(json.dumps(bad))
+    refused("not valid", meta_file)
+    ckpt.save_policy(d, cfg, agent)
+    for f in agent_dir.rglob("*"):  # the array data overwritten with garbage
+        if f.is_file() and f.stat().st_size > 0 and "metadata" not in f.name:
+            f.write_bytes(b"\x00garbage" * 4)
+    refused(r"unreadable|could not be restored|non-finite", agent_dir)
+
+
+def test_agent_classes_are_the_trainers():
+    from iil_jax import train
+
+    for kind, cls in train.AGENTS.items():
+        assert ckpt.agent_class(kind) is cls
+    assert {m["agent"] for m in config_lib.METHODS.values()} <= set(train.AGENTS)
