@@ -8,7 +8,9 @@ DIR receives
   ``safetensors`` package): float32 weights named after the Flax parameter tree;
 * ``policy.json``: what the module needs to be rebuilt (architecture, observation keys and
   shapes, noise size) and what a robot stack needs to act (chunk length, action scaling), plus
-  the full config the policy was trained with.
+  the full config the policy was trained with;
+* ``jax/``: the same seed's JAX agent as a policy directory (:func:`iil_jax.checkpoint.
+  save_policy`), which `python -m iil_jax.evaluate DIR` evaluates like a run directory.
 
 Exported networks: QC-FQL's one-step student (and, with ``--teacher``, the flow teacher with its
 Euler sampler); SAC's tanh-Gaussian actor; flow BC's student and teacher. The weights map by
@@ -350,13 +352,17 @@ def export_agent(
     obs_spec: ObsSpec | None = None,
     seed_index: int | None = None,
     verify: bool = True,
+    jax_policy: bool = False,
+    source_info: dict[str, Any] | None = None,
 ) -> Path:
     """Write ``policy.py``, the weights and ``policy.json`` for ``agent`` into ``out_dir``.
 
     ``teacher`` adds QC-FQL's flow teacher (flow BC always carries it). ``obs_spec`` (``{key:
     (shape, dtype)}`` without batch axis) defaults to the observation of ``cfg.env``.
     ``seed_index`` picks one seed of a swept agent. ``verify`` loads the export back with torch
-    (when importable) and checks it against the JAX actor. Returns ``out_dir``.
+    (when importable) and checks it against the JAX actor. ``jax_policy`` also writes ``jax/``,
+    the exported seed's agent as a policy directory, with ``source_info`` (where the agent came
+    from) in its ``meta.json``. Returns ``out_dir``.
     """
     method = cfg.train.method
     if method not in config_lib.METHODS:
@@ -451,6 +457,12 @@ def export_agent(
     }
     if num_seeds is not None:
         spec["seed_index"] = seed_index
+    if jax_policy:
+        # as in `main`: the torch export itself needs no Orbax
+        from iil_jax.checkpoint import EXPORT_JAX_DIR, save_policy
+
+        save_policy(out_dir / EXPORT_JAX_DIR, cfg, agent, source_info)
+        spec["jax"] = EXPORT_JAX_DIR
     (out_dir / "policy.json").write_text(json.dumps(spec, indent=2) + "\n")
     if verify and importlib.util.find_spec("torch") is not None:
         _verify(out_dir, agent, spec, obs_spec)
@@ -469,13 +481,24 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     # Imported here so that the export core works (and is tested) without the checkpoint code.
-    from iil_jax.checkpoint import CheckpointError, restore_agent
+    from iil_jax.checkpoint import CheckpointError, read_meta, restore_agent
 
     try:
         cfg, agent = restore_agent(args.source)
+        meta = read_meta(args.source)
+        seeds, i = meta.get("seeds", [cfg.train.seed]), args.seed_index or 0
+        source = Path(args.source).absolute()  # a run dir, its checkpoints/ or one step's
+        run = source.parents[1] if source.parent.name == "checkpoints" else source
+        run = run.parent if run.name == "checkpoints" else run
+        info = {
+            "run": run.name,  # the run directory's name, not where it lay
+            "epoch": int(meta["epoch"]),
+            "env_steps": int(meta.get("env_steps", 0)),
+            "seed": seeds[0] if len(seeds) == 1 else seeds[i] if 0 <= i < len(seeds) else None,
+        }
         out = export_agent(
             cfg, agent, args.out, args.teacher, seed_index=args.seed_index,
-            verify=not args.no_verify,
+            verify=not args.no_verify, jax_policy=True, source_info=info,
         )  # fmt: skip
     except (CheckpointError, ExportError) as err:
         print(f"error: {err}", file=sys.stderr)
@@ -484,6 +507,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"wrote {out}: {spec['method']} ({', '.join(spec['networks'])}), acting with "
         f"{spec['act_with']}, chunk of {spec['action']['chunk_length']}, weights {spec['weights']}"
+        f", JAX agent in {spec['jax']}/"
     )
     return 0
 

@@ -355,14 +355,22 @@ def test_cli_reports_a_checkpoint_error_with_exit_code_2(monkeypatch, capsys, qc
             raise CheckpointError(f"{path}: no checkpoint found")
         return cfg, agent
 
+    saved = []
     fake = types.ModuleType("iil_jax.checkpoint")
     fake.CheckpointError, fake.restore_agent = CheckpointError, restore_agent
+    fake.read_meta = lambda path: {"epoch": 4, "env_steps": 80, "seeds": [0]}
+    fake.save_policy = lambda directory, cfg, agent, info: saved.append((directory, info))
+    fake.EXPORT_JAX_DIR = "jax"
     monkeypatch.setitem(sys.modules, "iil_jax.checkpoint", fake)
     assert export.main(["runs/missing", "--out", str(tmp_path / "a")]) == 2
     assert "error: runs/missing: no checkpoint found" in capsys.readouterr().err
     assert export.main(["runs/ok", "--out", str(tmp_path / "b"), "--no-verify"]) == 0
     assert "acting with actor" in capsys.readouterr().out
     assert (tmp_path / "b" / "policy.py").is_file()
+    # and the JAX agent beside it, with where it came from (the run's name, not its path)
+    info = {"run": "ok", "epoch": 4, "env_steps": 80, "seed": 0}
+    assert saved == [(tmp_path / "b" / "jax", info)]
+    assert json.loads((tmp_path / "b" / "policy.json").read_text())["jax"] == "jax"
 
 
 def test_cli_exports_a_saved_checkpoint(tmp_path, capsys):
@@ -388,4 +396,11 @@ def test_cli_exports_a_saved_checkpoint(tmp_path, capsys):
     key = jax.random.key(1)
     with torch.no_grad():
         got = policy(obs_t, jax_noise(key, (2, agent.chunk_dim)))
-    assert max_diff(got, jax.jit(agent.sample_actions)(obs, key)) < TOL
+    act = jax.jit(lambda agent, obs, key: agent.sample_actions(obs, key))
+    assert max_diff(got, act(agent, obs, key)) < TOL
+    # the directory serves JAX users too: jax/ restores the same agent, without the trainer
+    loaded_cfg, loaded = checkpoint.load_policy(tmp_path / "policy")
+    assert loaded_cfg == cfg
+    np.testing.assert_array_equal(act(loaded, obs, key), act(agent, obs, key))
+    meta = checkpoint.read_policy_meta(tmp_path / "policy")
+    assert (meta["run"], meta["epoch"], meta["seed"]) == ("run", 1, 0)
