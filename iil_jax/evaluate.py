@@ -1,12 +1,16 @@
 """`python -m iil_jax.evaluate SOURCE [--episodes N] [--video out.gif|out.mp4]`: a trained policy
 on held-out episodes, with hazard events counted over every step, as a printed summary and JSON.
 
-SOURCE is a run directory, its ``checkpoints/`` directory or one ``checkpoints/<epoch>/``. The
-agent is restored (Orbax) against the config saved with it and acts alone, with no installer, one
-episode per world and no auto-reset, exactly as the trainer's held-out evaluation does (same key,
-same starts, same episode loop): with `--episodes` equal to the run's `train.eval_episodes` these
-are the episodes of its final evaluation. On top of that this loop counts, at every step of
-every episode:
+SOURCE is a run directory, its ``checkpoints/`` directory or one ``checkpoints/<epoch>/``, or
+an export directory (``python -m iil_jax.export``, which holds the JAX agent in ``jax/``) or such
+a policy directory itself (`checkpoint.save_policy`); which one is told by the files it holds.
+The agent is restored (Orbax) against the config saved with it and acts alone, with no installer,
+one episode per world and no auto-reset, exactly as the trainer's held-out evaluation does (same
+key, same starts, same episode loop): with `--episodes` equal to the run's
+`train.eval_episodes` these are the episodes of its final evaluation. A policy trained under
+`env.impl=warp` is evaluated under `impl=jax` on a machine without a GPU, which it says (the
+backends agree, experiments/RESULTS.md). On top of that this loop counts, at every step of every
+episode:
 
     excess_force    a buck surface pushed beyond `installer.damage_force` (300 N by default)
     excess_wedge    inside the opening, loaded beyond `installer.wedge_force` and tilted beyond
@@ -26,8 +30,10 @@ with imageio-ffmpeg or an `ffmpeg` executable; without an encoder it says so and
 
     python -m iil_jax.evaluate runs/qc_fql-seed0-... --episodes 200
     python -m iil_jax.evaluate runs/qc_fql-seed0-... --friction 0.8 --video rollout.gif
+    python -m iil_jax.evaluate policy_dir --episodes 16 --video seat.gif
 
-Exit status 2 with the reason for a missing, partial, corrupt or mismatched checkpoint.
+Exit status 2 with the reason for a missing, partial, corrupt or mismatched checkpoint or
+policy.
 """
 
 from __future__ import annotations
@@ -393,6 +399,57 @@ def _seed_slice(tree: Any, i: int, num_seeds: int) -> Any:
     return tree if num_seeds == 1 else jax.tree.map(lambda x: x[i], tree)
 
 
+def restore_source(
+    source: str | Path, step: int | None = None, seed_index: int | None = None
+) -> tuple[config_lib.Config, Any, list[int], dict[str, Any]]:
+    """(saved config, agent, seeds, provenance) of a run directory (any of its forms) or a
+    policy directory (an export directory or its ``jax/``).
+
+    Provenance: ``kind`` ('run' or 'policy'), ``checkpoint_step`` and ``env_steps`` (None where
+    a policy does not record them). Raises CheckpointError or ConfigError (arguments)."""
+    source = Path(source)
+    policy = checkpoint.policy_dir(source)
+    if policy is not None:
+        if step is not None:
+            raise config_lib.ConfigError(
+                f"--checkpoint-step {step}: {source} is an exported policy, which holds one agent"
+            )
+        meta = checkpoint.read_policy_meta(policy)
+        seed = meta.get("seed")
+        seeds = [seed if seed is not None else meta.get("config", {}).get("train", {}).get("seed")]
+    else:
+        step = _step_of(source, step)
+        meta = checkpoint.read_meta(source, step)
+        seeds = list(meta.get("seeds", [0]))
+    if seed_index is not None and not 0 <= seed_index < len(seeds):
+        raise config_lib.ConfigError(
+            f"--seed-index {seed_index}: the {'policy' if policy else 'checkpoint'} holds "
+            f"{len(seeds)} seed(s) {seeds}"
+        )
+    if policy is not None:
+        cfg, agent = checkpoint.load_policy(policy)
+        info = {"kind": "policy", "checkpoint_step": meta.get("epoch"),
+                "env_steps": meta.get("env_steps"), "run": meta.get("run")}  # fmt: skip
+    else:
+        cfg, agent = checkpoint.restore_agent(source, step)
+        info = {"kind": "run", "checkpoint_step": int(meta["epoch"]),
+                "env_steps": int(meta.get("env_steps", 0))}  # fmt: skip
+    return cfg, agent, seeds, info
+
+
+def runnable_impl(cfg: config_lib.Config) -> tuple[config_lib.Config, str | None]:
+    """`cfg`, under impl=jax if it says warp and this machine has no GPU, with a one-line
+    note saying so (else None)."""
+    if cfg.env.impl != "warp" or jax.default_backend() != "cpu":
+        return cfg, None
+    note = (
+        "note: trained with env.impl=warp; this machine has no GPU, so it is evaluated with "
+        "impl=jax (the two agree on seating and jamming, experiments/RESULTS.md 'Backend "
+        "agreement')"
+    )
+    return dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, impl="jax")), note
+
+
 def evaluate_checkpoint(
     source: str | Path,
     episodes: int,
@@ -403,21 +460,18 @@ def evaluate_checkpoint(
     video_episodes: int = 2,
     video_size: int = 256,
 ) -> dict[str, Any]:
-    """Restores `source`, evaluates it and returns the report (see the module docstring).
+    """Restores `source` (a run or a policy directory), evaluates it and returns the report
+    (see the module docstring).
 
-    Raises CheckpointError (checkpoint) or ConfigError (arguments)."""
+    Raises CheckpointError (checkpoint or policy) or ConfigError (arguments)."""
     source = Path(source)
-    step = _step_of(source, step)
-    meta = checkpoint.read_meta(source, step)
-    seeds = list(meta.get("seeds", [0]))
-    if seed_index is not None and not 0 <= seed_index < len(seeds):
-        raise config_lib.ConfigError(
-            f"--seed-index {seed_index}: the checkpoint holds {len(seeds)} seed(s) {seeds}"
-        )
     if episodes < 1:
         raise config_lib.ConfigError(f"--episodes {episodes}: need at least one")
-    saved_cfg, agent = checkpoint.restore_agent(source, step)
+    saved_cfg, agent, seeds, info = restore_source(source, step, seed_index)
     condition.validate(saved_cfg.env)
+    saved_cfg, impl_note = runnable_impl(saved_cfg)
+    if impl_note:
+        print(impl_note, file=sys.stderr)
     cfg = dataclasses.replace(
         saved_cfg, train=dataclasses.replace(saved_cfg.train, eval_episodes=episodes)
     )
@@ -435,10 +489,12 @@ def evaluate_checkpoint(
         per_seed.append(report)
     result: dict[str, Any] = {
         "source": str(source),
-        "checkpoint_step": int(meta["epoch"]),
-        "env_steps": int(meta.get("env_steps", 0)),
+        "source_kind": info["kind"],
+        "checkpoint_step": info["checkpoint_step"],
+        "env_steps": info["env_steps"],
         "method": cfg.train.method,
         "obs_mode": cfg.env.obs_mode,
+        "impl": cfg.env.impl,
         "episodes": episodes,
         "eval_seed": cfg.train.eval_seed,
         "condition": condition.to_json(),
@@ -450,6 +506,10 @@ def evaluate_checkpoint(
         "seeds": [r["seed"] for r in per_seed],
         "per_seed": per_seed,
     }
+    if impl_note:
+        result["impl_note"] = impl_note.removeprefix("note: ")
+    if info.get("run"):
+        result["run"] = info["run"]
     if len(per_seed) > 1:
         rates = np.array([r["success_rate"] for r in per_seed])
         result["success_rate_mean"] = float(rates.mean())
@@ -471,9 +531,16 @@ def _fmt_s(v: float | None) -> str:
 def print_report(result: dict[str, Any]) -> None:
     cond = result["condition"]
     pinned = {k: v for k, v in cond.items() if k != "randomised"}
+    step, env_steps = result["checkpoint_step"], result["env_steps"]
+    if result.get("source_kind") == "policy":
+        origin = f"exported policy {result['source']}"
+        if step is not None:
+            origin += f" (checkpoint {step} of {result.get('run') or 'its run'}"
+            origin += f", {env_steps:,d} env steps)" if env_steps is not None else ")"
+    else:
+        origin = f"checkpoint {step} ({env_steps:,d} env steps)"
     print(
-        f"{result['method']} checkpoint {result['checkpoint_step']} "
-        f"({result['env_steps']:,d} env steps), {result['episodes']} held-out episodes, "
+        f"{result['method']} {origin}, {result['episodes']} held-out episodes, "
         f"starts {'pinned ' + json.dumps(pinned) if pinned else 'randomised'}"
     )
     for r in result["per_seed"]:
@@ -507,7 +574,10 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("source", help="run directory, its checkpoints/ or one checkpoints/<epoch>/")
+    p.add_argument(
+        "source",
+        help="run directory, its checkpoints/ or one checkpoints/<epoch>/, or an export directory",
+    )
     p.add_argument("--episodes", type=int, default=200, help="held-out episodes (default 200)")
     p.add_argument("--checkpoint-step", type=int, default=None, help="default: the latest")
     p.add_argument("--seed-index", type=int, default=None, help="one seed of a sweep")
@@ -525,7 +595,9 @@ def main(argv: list[str] | None = None) -> int:
         help="pin the rotation (deg); --rot-offset=-3,0,0",
     )
     p.add_argument("--friction", type=float, default=None, help="pin mu on every buck surface")
-    p.add_argument("--out", default=None, help="JSON (default: RUN_DIR/eval_<time>.json)")
+    p.add_argument(
+        "--out", default=None, help="JSON (default: eval_<time>.json in the run or export dir)"
+    )
     p.add_argument("--video", default=None, help="also write a rollout video (.gif or .mp4)")
     p.add_argument("--video-episodes", type=int, default=2, help="episodes in the video")
     p.add_argument("--video-size", type=int, default=256, help="pixels per camera view")
@@ -549,10 +621,12 @@ def main(argv: list[str] | None = None) -> int:
     except (checkpoint.CheckpointError, config_lib.ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else (
-        checkpoint.checkpoint_root(args.source).parent
-        / f"eval_{time.strftime('%Y%m%d-%H%M%S')}.json"
-    )  # fmt: skip
+    if result["source_kind"] == "policy":  # beside policy.json, not inside the agent's jax/
+        home = checkpoint.policy_dir(args.source)
+        home = home.parent if home.name == checkpoint.EXPORT_JAX_DIR else home
+    else:
+        home = checkpoint.checkpoint_root(args.source).parent
+    out = Path(args.out) if args.out else home / f"eval_{time.strftime('%Y%m%d-%H%M%S')}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))
     print_report(result)

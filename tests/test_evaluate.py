@@ -1,5 +1,5 @@
-"""`python -m iil_jax.evaluate`: the report it writes, pinned starts, seed sweeps, and exit 2 with
-the reason for checkpoints it cannot use.
+"""`python -m iil_jax.evaluate`: the report it writes, pinned starts, seed sweeps, exported
+policies, and exit 2 with the reason for checkpoints it cannot use.
 
 The checkpoints are built without training (nothing here judges a policy's quality): a freshly
 created agent of the tiny test config, saved the way `train.run` saves, with a state item of the
@@ -10,6 +10,7 @@ comparison with the trainer's own evaluation compile more and are marked slow.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import sys
@@ -75,9 +76,15 @@ def _save_run(run_dir, cfg, seeds, meta_config=None):
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
+def tiny():
+    """The tiny test config (builds nothing)."""
+    return config_lib.load_config(train.DEFAULT_CONFIG, TINY)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, tiny):
     """{'single': a one-seed run dir, 'sweep': a two-seed run dir, 'config': their config}."""
-    cfg = config_lib.load_config(train.DEFAULT_CONFIG, TINY)
+    cfg = tiny
     root = tmp_path_factory.mktemp("runs")
     return {
         "config": cfg,
@@ -211,6 +218,52 @@ def test_video_falls_back_to_gif_without_an_mp4_encoder(tmp_path, monkeypatch, c
     img = Image.open(written)
     assert img.n_frames == 3
     assert [f.info["duration"] for f in ImageSequence.Iterator(img)] == [100, 100, 400]
+
+
+def _run_report(path):
+    r = json.loads(path.read_text())
+    for seed in r["per_seed"]:
+        seed.pop("eval_s")
+    return r
+
+
+def test_an_export_directory_evaluates_as_its_run(runs, tmp_path, capsys):
+    """An export's jax/ policy acts exactly as the checkpoint it came from: same episodes."""
+    cfg, agent = checkpoint.restore_agent(runs["single"])
+    export_dir = tmp_path / "export"
+    info = {"run": "single", "epoch": 0, "env_steps": 0, "seed": 0}
+    checkpoint.save_policy(export_dir / checkpoint.EXPORT_JAX_DIR, cfg, agent, info)
+    ours, theirs = tmp_path / "policy.json", tmp_path / "run.json"
+    assert _cli(runs["single"], "--out", theirs) == 0
+    capsys.readouterr()
+    assert _cli(export_dir, "--out", ours) == 0
+    assert "exported policy" in capsys.readouterr().out
+    policy, run = _run_report(ours), _run_report(theirs)
+    assert policy["source_kind"] == "policy" and run["source_kind"] == "run"
+    assert policy["per_seed"] == run["per_seed"] and policy["seeds"] == [0]
+    # its jax/ directory is a source too, and the default report goes into the export directory
+    assert _cli(export_dir / checkpoint.EXPORT_JAX_DIR) == 0
+    assert [p.name for p in export_dir.glob("eval_*.json")]
+    # one agent: no steps to choose, one seed
+    assert _cli(export_dir, "--checkpoint-step", "3") == 2
+    assert "holds one agent" in capsys.readouterr().err
+    assert _cli(export_dir, "--seed-index", "1") == 2
+    assert "--seed-index 1" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(
+    jax.default_backend() != "cpu", reason="the fallback is for machines without GPU"
+)
+def test_a_warp_policy_is_evaluated_with_impl_jax_on_a_cpu(runs, tmp_path, capsys):
+    cfg, agent = checkpoint.restore_agent(runs["single"])
+    warp = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, impl="warp"))
+    checkpoint.save_policy(tmp_path / "warp", warp, agent)
+    out = tmp_path / "report.json"
+    assert _cli(tmp_path / "warp", "--out", out) == 0
+    err = capsys.readouterr().err
+    assert len([line for line in err.splitlines() if "impl=jax" in line]) == 1
+    r = json.loads(out.read_text())
+    assert r["impl"] == "jax" and "impl=warp" in r["impl_note"]
 
 
 @pytest.mark.slow  # compiles the video rollout and the ray caster (~3-6 min on 2 CPU cores)
