@@ -11,9 +11,9 @@ the same recorded cues. With `--sharing`, each pilot is also run as the policy u
 sharing with each setting, for its takeover (intervention) rate.
 
 Pilots: `demonstrator` (the scripted expert with the human aim of Stage I), `expert` (perfect
-aim), `noisy` (the demonstrator with N(0, 0.3^2) action noise: a stand-in for an imperfect
-learned policy), `push` (a straight push), or `run:RUN_DIR` (a trained checkpoint's agent,
-executing its chunks as in training).
+aim), `noisy` or `noisy:SIGMA` (the demonstrator with N(0, SIGMA^2) action noise, 0.3 by
+default: a stand-in for an imperfect learned policy), `push` (a straight push), or
+`run:RUN_DIR` (a trained checkpoint's agent, executing its chunks as in training).
 
 Examples:
   python experiments/eval_predicates.py --episodes 64 --steps 300          # CPU, ~30 min
@@ -69,8 +69,9 @@ def make_pilot(name: str, env: WindowInsertionEnv) -> tuple[judge.Pilot, dict]:
         return judge.expert_pilot(Installer.make(env, human)), {"aim": P.HUMAN_AIM}
     if name == "expert":
         return judge.expert_pilot(Installer.make(env)), {"aim": "perfect"}
-    if name == "noisy":
-        return judge.expert_pilot(Installer.make(env, human), 0.3), {"action_noise": 0.3}
+    if name.split(":")[0] == "noisy":  # noisy or noisy:SIGMA
+        sigma = float(name.split(":")[1]) if ":" in name else 0.3
+        return judge.expert_pilot(Installer.make(env, human), sigma), {"action_noise": sigma}
     if name == "push":
         return judge.push_pilot(), {"push": 0.4}
     raise SystemExit(f"unknown pilot {name!r}")

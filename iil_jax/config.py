@@ -261,9 +261,18 @@ def build_config(values: dict[str, Any]) -> Config:
     agent_values = sections["agent"]
     if "horizon" in method and "horizon" not in agent_values:
         agent_values["horizon"] = method["horizon"]
+    env = from_dict(EnvConfig, sections["env"], "env")
+    if env.obs_mode == "privileged":
+        # the privileged ablation's vector has its own obs key; the encoder reads it unless told
+        nested = agent_values
+        if method["agent"] == "flow_bc":  # BC's agent config nests its policy's
+            nested = agent_values.setdefault("policy", {})
+        encoder = nested.setdefault("encoder", {})
+        if isinstance(encoder, dict):
+            encoder.setdefault("state_key", "privileged")
     agent = from_dict(AGENT_CONFIGS[method["agent"]], agent_values, "agent")
     cfg = Config(
-        env=from_dict(EnvConfig, sections["env"], "env"),
+        env=env,
         installer=from_dict(InstallerConfig, sections["installer"], "installer"),
         train=train,
         agent=agent,
@@ -272,8 +281,8 @@ def build_config(values: dict[str, Any]) -> Config:
         validate_tree(getattr(cfg, name), f"{name}.")
     if cfg.env.obs_mode == "proprio":  # the env offers it (Gym wrapper); no actor consumes it
         raise ConfigError(
-            "env.obs_mode: the agents act on 'state' or 'pixels'; 'proprio' (the 18-D vector "
-            "alone) is an observation of the env, not one the trainer learns from"
+            "env.obs_mode: the agents act on 'state', 'privileged' or 'pixels'; 'proprio' (the "
+            "18-D vector alone) is an observation of the env, not one the trainer learns from"
         )
     if "horizon" in method and getattr(cfg.agent, "horizon", None) != method["horizon"]:
         raise ConfigError(f"agent.horizon must be {method['horizon']} for {train.method}")

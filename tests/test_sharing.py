@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from iil_jax.envs.window_insertion import PROPRIO_DIM, State
+from iil_jax.envs.window_insertion import PROPRIO_DIM, STATE_DIM, State
 from iil_jax.installer import predicates as P
 from iil_jax.installer.expert import Installer
 from iil_jax.installer.sharing import ChunkQueue, ControlSharing, next_chunk_action
@@ -58,7 +58,12 @@ class KinematicBatchEnv:
                 "env/angular_error_deg": jnp.rad2deg(jnp.linalg.norm(rot)),
                 "env/suction_on": f32(1.0),
             },
-            info={"step": step, **{k: f32(v) for k, v in flags.items()}, "terminal_obs": obs},
+            info={
+                "step": step,
+                **{k: f32(v) for k, v in flags.items()},
+                "terminal_obs": obs,
+                "privileged": obs["state"],  # what the installer reads, as from the real env
+            },
         )
 
     def _reset_one(self):
@@ -292,5 +297,5 @@ def test_real_env_sharing_jits_once_and_stays_finite(batch_env, installer):
     np.testing.assert_allclose(act[~interv], agent[~interv])
     assert set(out["metrics"]) >= {f"installer/fired/{p}" for p in P.PREDICATES}
     assert set(out["metrics"]) >= {f"installer/hazard/{h}" for h in P.HAZARDS}
-    chex.assert_shape(out["transition"]["obs"]["state"], (steps, 2, 41))
-    assert ss2.env.obs["state"].shape == (2, 41)
+    chex.assert_shape(out["transition"]["obs"]["state"], (steps, 2, STATE_DIM))
+    assert ss2.env.obs["state"].shape == (2, STATE_DIM)

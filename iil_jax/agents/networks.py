@@ -100,7 +100,8 @@ class EncoderConfig:
 
     image_keys: tuple[str, ...] = ("wrist", "side")  # uint8 camera keys; any present => pixels
     proprio_key: str = "proprio"  # float vector fused with the image embeddings (x_t in R^18)
-    state_key: str = "state"  # low-dimensional privileged observation used in state mode
+    state_key: str = "state"  # the low-dimensional observation read without cameras: "state",
+    # or "privileged" for that ablation (the config sets it from env.obs_mode)
     stem_width: int = 64  # channels of the 7x7/2 stem convolution (ResNet convention)
     stage_widths: tuple[int, ...] = (64, 128, 256, 512)  # ResNet-10: one basic block per stage
     norm_groups: int = 4  # GroupNorm groups: no batch statistics, so updates stay pure functions

@@ -30,10 +30,10 @@ key                         shape, dtype         meaning
                                                  phase); listed in ``metadata["extras"]``
 ==========================  ===================  =================================================
 
-Observation modes follow the env's ``observation_spec()``: ``state`` (41,) and ``proprio`` (18,)
-float32; ``wrist`` / ``side`` (128, 128, 3) uint8 images in pixels mode. A human-recorded set
-(e.g. SpaceMouse teleoperation) is written with `save` from per-episode arrays and loads
-through exactly the same checks.
+Observation modes follow the env's ``observation_spec()``: ``state`` (30,), ``privileged`` (41,)
+and ``proprio`` (18,) float32; ``wrist`` / ``side`` (128, 128, 3) uint8 images in pixels mode.
+A human-recorded set (e.g. SpaceMouse teleoperation) is written with `save` from per-episode
+arrays and loads through exactly the same checks.
 """
 
 from __future__ import annotations

@@ -59,16 +59,24 @@ class InstallerConfig:
     # --- predicates (what makes the installer take over)
     contact_force: float = 5.0  # N summed over the buck surfaces above which the panel is "in
     # contact": above solver noise (< 1 N), well below the ~50 N a pushing expert presses with
-    entry_tolerance: float = 0.0003  # m of corner overhang tolerated at the buck face, and of
-    # misfit for the full depth once inside: ~3 deg of yaw (pushed, <= 2 deg self-aligns and
-    # 5 deg jams mid-depth, measured), ~0.3 mm beyond the 1 mm per-side gap laterally
+    entry_tolerance: float = 0.0003  # m of corner overhang tolerated at the buck face (the
+    # clearance-loss funnel, and the expert's own "knocked off square" test): ~0.3 mm beyond the
+    # 1 mm per-side gap laterally
     funnel_slope: float = 2.0  # extra corner overhang tolerated per m the corner still has to
     # travel to the buck face: one step moves it up to 25 mm closer while translating 25 mm and
     # turning 5 deg (22 mm of corner sweep), so ~2 mm of overhang can go per mm of approach
+    misfit_tolerance: float = 0.0003  # m of misfit (corner overhang if slid in the rest of the
+    # way) tolerated once the panel is inside the opening
+    approach_speed: float = 0.0  # m/s along the insertion axis from which a panel that does not
+    # fit is being forced (a person sees it driven at the jamb); slower, it is not yet a
+    # clearance loss (0: any speed)
     stall_window: int = 10  # steps (1 s) over which insertion must progress while in contact
     stall_progress: float = 0.002  # m of depth gained over the window that counts as progress
     seated_tolerance: float = 0.002  # m short of full depth that counts as seated (no stall)
-    wedge_force: float = 40.0  # N on the jamb pair (left+right or head+sill) that counts as wedged
+    wedge_force: float = 40.0  # N on the jamb pair (left+right or head+sill) that counts as
+    # loaded for the excess-wedge hazard
+    wedge_alarm_force: float = 40.0  # N on a jamb pair from which a tilted or one-sided panel
+    # is a wedge the installer steps in for (asymmetric_wedge)
     wedge_imbalance: float = 0.6  # |F_a - F_b| / (F_a + F_b) of a loaded pair: one-sided binding
     wedge_angle_deg: float = 1.5  # tilt inside the opening (yaw/pitch, or 1/4 of it in roll) that
     # turns a loaded pair into a wedge; below ~2 deg a pushed panel self-aligns
@@ -118,9 +126,11 @@ class InstallerConfig:
         positive = (
             "contact_force",
             "entry_tolerance",
+            "misfit_tolerance",
             "stall_progress",
             "seated_tolerance",
             "wedge_force",
+            "wedge_alarm_force",
             "wedge_angle_deg",
             "slip_warn",
             "slip_warn_deg",
@@ -144,6 +154,7 @@ class InstallerConfig:
                 raise ValueError(f"installer.{key} must be > 0, got {getattr(self, key)!r}")
         non_negative = (
             "funnel_slope",
+            "approach_speed",
             "seat_preload",
             "pivot_deg",
             "wiggle_deg",
@@ -275,16 +286,11 @@ cues_from_state_obs = cues_from_privileged
 
 def privileged_vector(state: State) -> jax.Array:
     """The privileged vector (..., PRIVILEGED_DIM) of a state (single or batched)."""
-    if "privileged" in state.info:
-        return state.info["privileged"]
-    # a hand-made stand-in for the env (tests' kinematic batch env) that still carries the
-    # privileged layout as its 'state' observation, as the env did before the state mode
-    legacy = state.obs.get("state")
-    if legacy is None or legacy.shape[-1] != PRIVILEGED_DIM:
+    if "privileged" not in state.info:
         raise KeyError(
             "state.info has no 'privileged' vector (WindowInsertionEnv.reset/step put it there)"
         )
-    return legacy
+    return state.info["privileged"]
 
 
 def observe(env: WindowInsertionEnv, state: State) -> Cues:
@@ -416,15 +422,18 @@ def update_memory(
 
 
 def clearance_loss(cfg: InstallerConfig, geom: Geometry, cues: Cues) -> jax.Array:
-    """Lateral/angular error beyond what the remaining clearance admits at the current depth:
-    before entry, a corner overhangs the opening more than its remaining approach can correct
-    (`clearance_excess`); once inside, the pose would not fit the rest of the way in
-    (`clearance_overlap` beyond `entry_tolerance`), the mid-depth jam of a yawed panel."""
+    """A panel driven in at `approach_speed` or faster whose pose the remaining clearance does
+    not admit: before entry, a corner overhangs the opening more than its remaining approach can
+    correct (`clearance_excess`); once inside, the pose would not fit the rest of the way in
+    (`clearance_overlap` beyond `misfit_tolerance`). A slow, careful push of a slightly skewed
+    panel is left alone: it jams softly and can be backed off (measured: the human-aim
+    demonstrator recovers from every such jam on its own)."""
     depth = cues.depth(geom)
     seated = depth > geom.full_depth - cfg.seated_tolerance
-    misfit = clearance_overlap(geom, cues.pos_err, cues.rot_err) > cfg.entry_tolerance
+    misfit = clearance_overlap(geom, cues.pos_err, cues.rot_err) > cfg.misfit_tolerance
     approach = clearance_excess(cfg, geom, cues) > 0.0
-    return jnp.where(depth > 0.0, misfit, approach) & ~seated
+    forced = cues.lin_vel[..., 0] >= cfg.approach_speed
+    return jnp.where(depth > 0.0, misfit, approach) & forced & ~seated
 
 
 def stall(cfg: InstallerConfig, geom: Geometry, cues: Cues, mem: WatchMemory) -> jax.Array:
@@ -446,7 +455,7 @@ def asymmetric_wedge(cfg: InstallerConfig, geom: Geometry, cues: Cues) -> jax.Ar
     pair = jnp.stack([f[..., LEFT] + f[..., RIGHT], f[..., HEAD] + f[..., SILL]], -1)
     diff = jnp.stack([f[..., LEFT] - f[..., RIGHT], f[..., HEAD] - f[..., SILL]], -1)
     imbalance = jnp.abs(diff) / jnp.maximum(pair, 1e-6)
-    loaded = pair > cfg.wedge_force
+    loaded = pair > cfg.wedge_alarm_force
     tilt = tilt_deg(cues.rot_err)
     depth = cues.depth(geom)
     inside = (depth > 0.0) & (depth < geom.full_depth - cfg.seated_tolerance)
