@@ -25,8 +25,11 @@ Starts follow the scene's randomisation; `--pos-offset`, `--rot-offset` and `--f
 their part of it (the rest stays random), e.g. `--rot-offset 0,0,3` for a 3 deg yaw at every
 start with random position and friction. A seed sweep evaluates every seed on the same episodes
 (or one, `--seed-index`). `--video` rolls out `--video-episodes` further episodes of the policy
-(the first starts of the same set) and writes the wrist | side camera views: GIF with Pillow, MP4
-with imageio-ffmpeg or an `ffmpeg` executable; without an encoder it says so and writes a GIF.
+(the first starts of the same set) and writes a third-person view of the arm, panel and buck
+(MuJoCo's renderer, `envs.viewer`) beside the policy's wrist and side cameras, captioned with
+time, depth, force and whether the installer has taken over; without a GL backend (EGL or
+OSMesa) it says so and shows the policy cameras alone. GIF with Pillow, MP4 with imageio-ffmpeg
+or an `ffmpeg` executable; without an encoder it says so and writes a GIF.
 
     python -m iil_jax.evaluate runs/qc_fql-seed0-... --episodes 200
     python -m iil_jax.evaluate runs/qc_fql-seed0-... --friction 0.8 --video rollout.gif
@@ -56,7 +59,7 @@ import numpy as np
 
 from iil_jax import checkpoint, evaluation, train
 from iil_jax import config as config_lib
-from iil_jax.envs import ACTION_DIM, BatchEnv, InitialCondition, scene
+from iil_jax.envs import ACTION_DIM, BatchEnv, InitialCondition, scene, viewer
 from iil_jax.installer import predicates
 
 PIN_FIELDS = ("pos_offset", "rot_offset_deg", "friction")
@@ -293,16 +296,50 @@ def make_drawer(cfg: config_lib.Config, size: int, chunk: int = 32):
     return draw
 
 
-def compose(wrist: np.ndarray, side: np.ndarray, caption: str):
-    """One video frame: wrist | side with a caption bar underneath (a PIL image)."""
-    from PIL import Image, ImageDraw
+def view_shape(size: int) -> tuple[int, int]:
+    """(height, width) of the third-person view beside two stacked `size` camera views: as tall
+    as the stack (with its 4-pixel separator), 4:3, even sides (H.264)."""
+    height = 2 * size + 4
+    return height, 2 * round(height * 2 / 3)
 
-    sep = np.full((wrist.shape[0], 4, 3), 255, np.uint8)
-    top = np.concatenate([wrist, sep, side], axis=1)
-    bar = np.full((18, top.shape[1], 3), 24, np.uint8)
+
+def compose(wrist: np.ndarray, side: np.ndarray, caption: str, view: np.ndarray | None = None):
+    """One video frame with a caption bar underneath (a PIL image): wrist | side, or with a
+    third-person `view` (`view_shape`), view | wrist over side."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    if view is None:
+        sep = np.full((wrist.shape[0], 4, 3), 255, np.uint8)
+        top = np.concatenate([wrist, sep, side], axis=1)
+    else:
+        cams = np.concatenate([wrist, np.full((4, *wrist.shape[1:]), 255, np.uint8), side])
+        sep = np.full((view.shape[0], 4, 3), 255, np.uint8)
+        top = np.concatenate([view, sep, cams], axis=1)
+    # the policy cameras alone keep the small bar and font; a frame people watch gets a legible
+    # caption (Pillow's default font scales from Pillow 10.1 on)
+    bar_h = 18 if view is None else max(18, top.shape[0] // 18)
+    font = None
+    if view is not None:
+        try:
+            font = ImageFont.load_default(size=bar_h - 8)
+        except TypeError:
+            font = None
+    bar = np.full((bar_h, top.shape[1], 3), 24, np.uint8)
     img = Image.fromarray(np.concatenate([top, bar], axis=0))
-    ImageDraw.Draw(img).text((4, top.shape[0] + 3), caption, fill=(235, 235, 235))
+    offset = 3 if font is None else 4
+    ImageDraw.Draw(img).text((4, top.shape[0] + offset), caption, fill=(235, 235, 235), font=font)
     return img
+
+
+def open_viewer(cfg: config_lib.Config, size: int) -> viewer.ThirdPersonViewer | None:
+    """The third-person view for `--video`, or None (with a one-line note) where no GL context
+    can be made: the video then shows the policy cameras alone."""
+    mj_model, _ = scene.build(cfg.env.scene)
+    try:
+        return viewer.ThirdPersonViewer(mj_model, *view_shape(size))
+    except viewer.ViewerUnavailable as e:
+        print(f"note: video without the third-person view: {e}", file=sys.stderr)
+        return None
 
 
 def write_video(frames: list, path: Path, fps: float, repeats: list[int] | None = None) -> Path:
@@ -351,22 +388,28 @@ def video(cfg, agent, key, condition: Condition, episodes: int, n_total: int,
     rollout = make_video_rollout(cfg, n_total, min(episodes, n_total))
     rec = jax.device_get(rollout(agent, key, *condition.arrays()))
     draw = make_drawer(cfg, size)
+    view = open_viewer(cfg, size)
     frames, repeats, outcomes = [], [], []
     dt = cfg.env.control_dt
-    for e in range(rec["alive"].shape[1]):
-        t_end = int(rec["alive"][:, e].sum())  # frames of this episode (the start included)
-        seated = bool(rec["success"][e])
-        outcomes.append({"episode": e, "steps": t_end - 1, "seated": seated})
-        images = draw(rec["qpos"][:t_end, e])
-        for t in range(t_end):
-            caption = (
-                f"ep {e + 1}  t {t * dt:4.1f} s  depth {rec['depth'][t, e] * 1000:5.1f} mm  "
-                f"F {rec['force'][t, e]:5.0f} N"
-            )
-            if t == t_end - 1:
-                caption += "  SEATED" if seated else "  not seated"
-            frames.append(compose(images["wrist"][t], images["side"][t], caption))
-            repeats.append(1 if t < t_end - 1 else HOLD_LAST)
+    try:
+        for e in range(rec["alive"].shape[1]):
+            t_end = int(rec["alive"][:, e].sum())  # frames of this episode (the start included)
+            seated = bool(rec["success"][e])
+            outcomes.append({"episode": e, "steps": t_end - 1, "seated": seated})
+            images = draw(rec["qpos"][:t_end, e])
+            for t in range(t_end):
+                caption = (
+                    f"ep {e + 1}  t {t * dt:4.1f} s  depth {rec['depth'][t, e] * 1000:5.1f} mm  "
+                    f"F {rec['force'][t, e]:5.0f} N  takeover off"  # the policy acts alone
+                )
+                if t == t_end - 1:
+                    caption += "  SEATED" if seated else "  not seated"
+                third = None if view is None else view(rec["qpos"][t, e])
+                frames.append(compose(images["wrist"][t], images["side"][t], caption, third))
+                repeats.append(1 if t < t_end - 1 else HOLD_LAST)
+    finally:
+        if view is not None:
+            view.close()
     written = write_video(frames, path, 1.0 / dt, repeats)
     return {
         "path": str(written),
@@ -374,6 +417,7 @@ def video(cfg, agent, key, condition: Condition, episodes: int, n_total: int,
         "frames": len(frames),
         "duration_s": sum(repeats) * dt,
         "size": size,
+        "third_person": view is not None,
     }
 
 

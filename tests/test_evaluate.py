@@ -1,5 +1,5 @@
 """`python -m iil_jax.evaluate`: the report it writes, pinned starts, seed sweeps, exported
-policies, and exit 2 with the reason for checkpoints it cannot use.
+policies, the video's third-person view, and exit 2 with the reason for checkpoints it cannot use.
 
 The checkpoints are built without training (nothing here judges a policy's quality): a freshly
 created agent of the tiny test config, saved the way `train.run` saves, with a state item of the
@@ -23,7 +23,7 @@ import pytest
 
 from iil_jax import checkpoint, evaluate, evaluation, train
 from iil_jax import config as config_lib
-from iil_jax.envs import ACTION_DIM
+from iil_jax.envs import ACTION_DIM, scene, viewer
 from iil_jax.installer.predicates import HAZARDS
 
 from .test_train import TINY
@@ -266,6 +266,92 @@ def test_a_warp_policy_is_evaluated_with_impl_jax_on_a_cpu(runs, tmp_path, capsy
     assert r["impl"] == "jax" and "impl=warp" in r["impl_note"]
 
 
+# ---------------------------------------------------------------------------------- video
+def _staging_qpos(mj_model, info):
+    import mujoco
+
+    qpos = np.array(mujoco.MjData(mj_model).qpos)
+    qpos[info.arm_qpos_adr] = info.q_staging
+    pa = info.panel_qpos_adr
+    qpos[pa : pa + 3], qpos[pa + 3 : pa + 7] = info.staging_pos, info.seat_quat
+    return qpos
+
+
+def _fake_rollout(monkeypatch, cfg, frames=3):
+    """`evaluate.video`'s rollout and ray caster replaced by stand-ins (nothing compiles): one
+    episode of `frames` frames at the staging pose, policy cameras in flat colours."""
+    mj_model, info = scene.build(cfg.env.scene)
+    qpos = np.repeat(_staging_qpos(mj_model, info)[None, None], frames, 0)
+    rec = {
+        "qpos": qpos,
+        "alive": np.ones((frames, 1), bool),
+        "depth": np.linspace(0, 0.06, frames)[:, None],
+        "force": np.zeros((frames, 1)),
+        "success": np.array([True]),
+    }
+    monkeypatch.setattr(evaluate, "make_video_rollout", lambda *a: lambda *b: rec)
+
+    def drawer(cfg, size):
+        return lambda q: {c: np.full((len(q), size, size, 3), v, np.uint8)
+                          for c, v in (("wrist", 60), ("side", 120))}  # fmt: skip
+
+    monkeypatch.setattr(evaluate, "make_drawer", drawer)
+
+
+def test_the_third_person_view_renders_the_workcell(tiny):
+    cfg = tiny
+    mj_model, info = scene.build(cfg.env.scene)
+    try:
+        view = viewer.ThirdPersonViewer(mj_model, *evaluate.view_shape(64))
+    except viewer.ViewerUnavailable as e:
+        pytest.skip(f"no GL here: {e}")
+    with view:
+        img = view(_staging_qpos(mj_model, info))
+    assert img.shape == (*evaluate.view_shape(64), 3) and img.dtype == np.uint8
+    colours = np.unique(img.reshape(-1, 3), axis=0)
+    assert len(colours) > 50 and img.std() > 10  # a scene, not one flat colour
+    # the arm's orange links are in view
+    orange = (img[..., 0] > 150) & (img[..., 1] < 140) & (img[..., 2] < 80)
+    assert orange.mean() > 0.005
+
+
+def test_the_video_shows_the_view_beside_the_cameras_or_falls_back(
+    tiny, tmp_path, monkeypatch, capsys
+):
+    from PIL import Image
+
+    cfg, size = tiny, 32
+    _fake_rollout(monkeypatch, cfg)
+    args = (cfg, None, None, evaluate.Condition(), 1, EPISODES)
+    try:
+        viewer.ThirdPersonViewer(scene.build(cfg.env.scene)[0], 8, 8).close()
+        has_gl = True
+    except viewer.ViewerUnavailable:
+        has_gl = False
+    if has_gl:
+        v = evaluate.video(*args, tmp_path / "view.gif", size)
+        assert v["third_person"] and v["frames"] == 3
+        view_h, view_w = evaluate.view_shape(size)
+        img = Image.open(tmp_path / "view.gif")
+        assert img.size == (view_w + 4 + size, view_h + 18)
+        frame = np.asarray(img.convert("RGB"))
+        assert frame[:view_h, :view_w].std() > 10  # the rendered scene
+        wrist = frame[:size, view_w + 4 :].astype(float)  # the stand-in's flat grey 60
+        assert abs(wrist.mean() - 60) < 3 and wrist.std() < 3
+
+    # no GL context: a one-line note, and the policy cameras alone
+    def no_gl(*_):
+        raise RuntimeError("gladLoadGL error\nmore detail")
+
+    monkeypatch.setattr(viewer, "new_renderer", no_gl)
+    capsys.readouterr()
+    v = evaluate.video(*args, tmp_path / "cams.gif", size)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "without the third-person view" in err[0] and "libosmesa6" in err[0]
+    assert not v["third_person"]
+    assert Image.open(tmp_path / "cams.gif").size == (2 * size + 4, size + 18)
+
+
 @pytest.mark.slow  # compiles the video rollout and the ray caster (~3-6 min on 2 CPU cores)
 def test_video_shows_each_episode_to_its_end(runs, tmp_path):
     from PIL import Image, ImageSequence
@@ -281,7 +367,11 @@ def test_video_shows_each_episode_to_its_end(runs, tmp_path):
     held = v["frames"] + 2 * (evaluate.HOLD_LAST - 1)
     assert v["duration_s"] == pytest.approx(held * dt)
     img = Image.open(gif)
-    assert img.size == (2 * 32 + 4, 32 + 18)
+    if v["third_person"]:  # view | wrist over side, the caption bar at least 18 pixels
+        view_h, view_w = evaluate.view_shape(32)
+        assert img.size == (view_w + 4 + 32, view_h + 18)
+    else:
+        assert img.size == (2 * 32 + 4, 32 + 18)
     # Pillow merges identical consecutive frames into one longer one: compare the total time
     total_ms = sum(f.info["duration"] for f in ImageSequence.Iterator(img))
     assert total_ms == pytest.approx(held * dt * 1000)
