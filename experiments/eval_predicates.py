@@ -45,6 +45,8 @@ from iil_jax.installer.sharing import ControlSharing
 BEFORE = {
     "misfit_tolerance": 0.0003,
     "approach_speed": 0.0,
+    "lookahead_s": 0.0,
+    "idle_window": 0,
     "funnel_slope": 2.0,
     "stall_window": 10,
     "stall_progress": 0.002,

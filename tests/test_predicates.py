@@ -134,21 +134,27 @@ def test_privileged_vector_decodes_to_the_true_task_state(env, jit_env):
 
 
 def test_clearance_loss(geom):
+    driven = {"lin_vel": (0.1, 0.0, 0.0)}  # 10 mm a step toward the buck
     fires = [
-        cues(x=depth_x(0.0), lateral=(0.002, 0.0)),  # at the face, 2 mm off
-        cues(x=depth_x(-0.002), rot_deg=(2, 0, 0)),  # 2 deg of roll 2 mm before the buck
-        cues(x=depth_x(0.03), rot_deg=(0, 0, 7)),  # yawed 7 deg mid-depth: cannot go deeper
-        cues(lateral=(0.005, 0.005), rot_deg=(5, 5, 5)),  # worst start: a corner in the buck
+        cues(x=depth_x(0.0), lateral=(0.002, 0.0), **driven),  # at the face, 2 mm off
+        cues(x=depth_x(-0.002), rot_deg=(2, 0, 0), **driven),  # 2 deg of roll 2 mm before it
+        cues(x=depth_x(0.03), rot_deg=(0, 0, 7), **driven),  # yawed 7 deg mid-depth
+        cues(lateral=(0.005, 0.005), rot_deg=(5, 5, 5), **driven),  # worst start, driven in
     ]
     quiet = [
-        cues(x=depth_x(0.0), lateral=(0.0005, 0.0)),
-        cues(lateral=(0.002, 0.0)),  # 2 mm off, but 30 mm away: correctable on the way
-        cues(x=depth_x(-0.002), rot_deg=(0.2, 0, 0)),
-        cues(x=depth_x(0.03), rot_deg=(0, 0, 2)),  # self-aligns when pushed
-        cues(x=0.0, lateral=(0.001, 0.0)),  # seated
+        cues(x=depth_x(0.0), lateral=(0.0005, 0.0), **driven),
+        cues(lateral=(0.002, 0.0), **driven),  # 2 mm off, 30 mm away: correctable on the way
+        cues(x=depth_x(-0.002), rot_deg=(0.2, 0, 0), **driven),
+        cues(x=depth_x(0.03), rot_deg=(0, 0, 2), **driven),  # self-aligns when pushed
+        cues(x=0.0, lateral=(0.001, 0.0), **driven),  # seated
+        # skewed, but pushed as carefully as the demonstrator does (<= 0.06 m/s): not forced
+        cues(x=depth_x(0.0), lateral=(0.002, 0.0), lin_vel=(0.05, 0.0, 0.0)),
+        cues(x=depth_x(0.03), rot_deg=(0, 0, 7)),  # at rest
     ]
     assert all(bool(P.clearance_loss(CFG, geom, c)) for c in fires)
     assert not any(bool(P.clearance_loss(CFG, geom, c)) for c in quiet)
+    anyspeed = dataclasses.replace(CFG, approach_speed=0.0)
+    assert bool(P.clearance_loss(anyspeed, geom, quiet[-1]))
 
 
 def test_stall_needs_contact_over_the_window_and_no_progress(geom):
@@ -170,16 +176,29 @@ def test_stall_needs_contact_over_the_window_and_no_progress(geom):
     assert not bool(P.stall(CFG, geom, seated, feed(geom, [seated] * (w + 1))))
 
 
+def test_idle_stall_needs_no_contact_only_time_without_new_depth(geom):
+    cfg = dataclasses.replace(CFG, idle_window=30)
+    hover = cues(x=depth_x(-0.01))  # hovering before the buck, untouched
+    assert not bool(P.stall(cfg, geom, hover, feed(geom, [hover] * 30, cfg)))
+    assert bool(P.stall(cfg, geom, hover, feed(geom, [hover] * 31, cfg)))  # 30 steps idle
+    off = dataclasses.replace(CFG, idle_window=0)
+    assert not bool(P.stall(off, geom, hover, feed(geom, [hover] * 31, off)))  # 0: off
+    # creeping 1 mm a step: a new 2 mm of depth every other step resets the clock
+    creep = [cues(x=depth_x(-0.04 + 0.001 * i)) for i in range(40)]
+    assert not bool(P.stall(cfg, geom, creep[-1], feed(geom, creep, cfg)))
+
+
 def test_asymmetric_wedge(geom):
     inside = depth_x(0.025)
     fires = [
         cues(x=inside, rot_deg=(0, 0, 1.0), force=(120, 0, 0, 0, 0)),  # one jamb, tilted
         cues(x=inside, rot_deg=(0, 0, 3.0), force=(60, 55, 0, 0, 0)),  # diagonal pair, 3 deg
-        cues(x=inside, rot_deg=(0, 2.0, 0), force=(0, 0, 10, 90, 0)),  # pitched onto the sill
+        cues(x=inside, rot_deg=(0, 2.0, 0), force=(0, 0, 10, 110, 0)),  # pitched onto the sill
     ]
     quiet = [
         cues(x=inside, rot_deg=(0, 0, 0.2), force=(120, 0, 0, 0, 0)),  # square, pressed sideways
         cues(x=inside, rot_deg=(0, 0, 3.0), force=(10, 5, 0, 0, 0)),  # tilted, hardly loaded
+        cues(x=inside, rot_deg=(0, 0, 3.0), force=(40, 45, 0, 0, 0)),  # a soft bind, backed off
         cues(x=depth_x(-0.005), rot_deg=(0, 0, 3.0), force=(120, 0, 0, 0, 0)),  # on the face
         cues(x=0.0, rot_deg=(0, 0, 3.0), force=(120, 0, 0, 0, 200)),  # seated
     ]
@@ -215,7 +234,7 @@ def test_evaluate_names_every_predicate_and_jits_once(geom):
     quiet = fn(calm, mem)
     assert set(quiet) == set(P.PREDICATES)
     assert not any(bool(v) for v in quiet.values())
-    loud = fn(cues(x=depth_x(0.0), lateral=(0.003, 0.0), suction=0.0), mem)
+    loud = fn(cues(x=depth_x(0.0), lateral=(0.003, 0.0), suction=0.0, lin_vel=(0.1, 0, 0)), mem)
     assert bool(loud["clearance_loss"]) and bool(loud["unstable_suction"])
     # batched (vmapped) over worlds as the sharing wrapper uses it
     both = jax.tree.map(lambda a, b: jnp.stack([a, b]), calm, cues(suction=0.0))

@@ -25,7 +25,7 @@ class KinematicBatchEnv:
     """`num_envs` kinematic panels with the BatchEnv interface (reset/step, auto-reset).
 
     The panel centre and orientation move by exactly the commanded deltas. A corner that
-    overhangs the opening cannot pass the buck face: the panel binds there with 80 N on the left
+    overhangs the opening cannot pass the buck face: the panel binds there with 150 N on the left
     jamb. The stop holds it at full depth. Success: seated, slow and centred."""
 
     def __init__(self, geom: P.Geometry, num_envs: int, lateral=(0.0, 0.0), rot_deg=(0, 0, 0)):
@@ -92,7 +92,7 @@ class KinematicBatchEnv:
         new_x = jnp.where(bound, jnp.maximum(pos[0], jnp.minimum(new_pos[0], stop_x)), new_pos[0])
         new_pos = new_pos.at[0].set(jnp.minimum(new_x, 0.0))  # the stop
         vel = (new_pos - pos) / g.control_dt
-        force = jnp.zeros(5).at[0].set(jnp.where(bound, 80.0, 0.0))
+        force = jnp.zeros(5).at[0].set(jnp.where(bound, 150.0, 0.0))
         seated = new_pos[0] > -1e-4
         success = seated & (jnp.linalg.norm(vel) < 0.01) & (jnp.linalg.norm(new_pos[1:]) < 0.002)
         step = s.info["step"] + 1

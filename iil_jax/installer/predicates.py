@@ -67,16 +67,23 @@ class InstallerConfig:
     # turning 5 deg (22 mm of corner sweep), so ~2 mm of overhang can go per mm of approach
     misfit_tolerance: float = 0.0003  # m of misfit (corner overhang if slid in the rest of the
     # way) tolerated once the panel is inside the opening
-    approach_speed: float = 0.0  # m/s along the insertion axis from which a panel that does not
-    # fit is being forced (a person sees it driven at the jamb); slower, it is not yet a
-    # clearance loss (0: any speed)
+    lookahead_s: float = 0.1  # s ahead at the current approach speed where the funnel is read:
+    # a panel driven at the buck is judged by where it is about to be (one control step)
+    approach_speed: float = 0.08  # m/s along the insertion axis from which a panel that does
+    # not fit is being forced (a person sees it driven at the jamb); slower, it is not yet a
+    # clearance loss (0: any speed). The human-aim demonstrator pushes at <= 0.06 m/s and
+    # recovers from every skewed entry on its own (experiments/RESULTS.md, eval_predicates)
     stall_window: int = 10  # steps (1 s) over which insertion must progress while in contact
     stall_progress: float = 0.002  # m of depth gained over the window that counts as progress
+    idle_window: int = 40  # steps (4 s) without a new `stall_progress` of depth, in contact or
+    # not, after which the insertion counts as stalled too (0: off): a hesitating or wandering
+    # pilot; the demonstrator gains depth faster than that, episodes last 3.6-7.3 s
     seated_tolerance: float = 0.002  # m short of full depth that counts as seated (no stall)
     wedge_force: float = 40.0  # N on the jamb pair (left+right or head+sill) that counts as
     # loaded for the excess-wedge hazard
-    wedge_alarm_force: float = 40.0  # N on a jamb pair from which a tilted or one-sided panel
-    # is a wedge the installer steps in for (asymmetric_wedge)
+    wedge_alarm_force: float = 100.0  # N on a jamb pair from which a tilted or one-sided panel
+    # is a wedge the installer steps in for (asymmetric_wedge); the demonstrator binds with
+    # 40-130 N at 1-3 deg and backs off by itself, so 40 N fired on it
     wedge_imbalance: float = 0.6  # |F_a - F_b| / (F_a + F_b) of a loaded pair: one-sided binding
     wedge_angle_deg: float = 1.5  # tilt inside the opening (yaw/pitch, or 1/4 of it in roll) that
     # turns a loaded pair into a wedge; below ~2 deg a pushed panel self-aligns
@@ -154,6 +161,7 @@ class InstallerConfig:
                 raise ValueError(f"installer.{key} must be > 0, got {getattr(self, key)!r}")
         non_negative = (
             "funnel_slope",
+            "lookahead_s",
             "approach_speed",
             "seat_preload",
             "pivot_deg",
@@ -167,6 +175,7 @@ class InstallerConfig:
                 raise ValueError(f"installer.{key} must be >= 0, got {getattr(self, key)!r}")
         counts = {
             "stall_window": 2,
+            "idle_window": 0,
             "max_reinsertions": 1,
             "min_takeover_steps": 1,
             "max_takeover_steps": 1,
@@ -336,11 +345,14 @@ def leading_depth(geom: Geometry, cues: Cues) -> jax.Array:
 
 def clearance_excess(cfg: InstallerConfig, geom: Geometry, cues: Cues) -> jax.Array:
     """How far (m) the worst corner overhangs the opening's footprint beyond what is admissible
-    at its depth: the entry tolerance, plus `funnel_slope` x its distance still to travel to the
-    buck face (what an installer can still correct on the way). > 0: clearance is lost. ()"""
+    where it will be `lookahead_s` ahead at its current approach speed: the entry tolerance,
+    plus `funnel_slope` x its distance still to travel to the buck face then (what an installer
+    can still correct on the way; a panel coming in fast has less of it). > 0: clearance is
+    lost. ()"""
     corners = panel_corners(geom, cues.pos_err, cues.rot_err)
     overhang = jnp.max(jnp.abs(corners[:, 1:]), axis=1) - geom.opening_half  # (8,)
-    corner_depth = corners[:, 0] + geom.half_thickness  # 0 at the buck face, t when seated
+    ahead = jnp.maximum(cues.lin_vel[..., 0], 0.0) * cfg.lookahead_s
+    corner_depth = corners[:, 0] + geom.half_thickness + ahead  # 0 at the buck face, t seated
     admissible = cfg.entry_tolerance + cfg.funnel_slope * jnp.maximum(0.0, -corner_depth)
     return jnp.max(overhang - admissible)
 
@@ -367,7 +379,9 @@ class WatchMemory:
     depth_hist (W,) depth at the last W steps (ring, newest at `head - 1`); contact_hist (W,)
     in-contact flags; count () steps recorded this episode; head () next ring slot; entered ()
     panel currently inside the opening; entries () times it entered this episode (or since the
-    installer last handed back); attached () suction state at the last step (suction-lost hazard).
+    installer last handed back); attached () suction state at the last step (suction-lost hazard);
+    best_depth () deepest depth reached, counted in steps of `stall_progress`; idle () steps
+    since it last grew (the idle stall).
     """
 
     depth_hist: jax.Array
@@ -377,6 +391,8 @@ class WatchMemory:
     entered: jax.Array
     entries: jax.Array
     attached: jax.Array
+    best_depth: jax.Array
+    idle: jax.Array
 
 
 def init_memory(cfg: InstallerConfig, geom: Geometry, cues: Cues) -> WatchMemory:
@@ -392,6 +408,8 @@ def init_memory(cfg: InstallerConfig, geom: Geometry, cues: Cues) -> WatchMemory
         entered=jnp.zeros((), bool),
         entries=jnp.zeros((), jnp.int32),
         attached=cues.suction > 0.5,
+        best_depth=cues.depth(geom).astype(jnp.float32),
+        idle=-jnp.ones((), jnp.int32),  # the first record below makes it 0
     )
     return _record(cfg, geom, mem, cues, contact=jnp.zeros((), bool))
 
@@ -400,7 +418,10 @@ def _record(cfg, geom, mem: WatchMemory, cues: Cues, contact) -> WatchMemory:
     depth = cues.depth(geom)
     entered_now = depth > cfg.entered_depth
     entry = entered_now & ~mem.entered
+    gained = depth >= mem.best_depth + cfg.stall_progress
     return mem.replace(
+        best_depth=jnp.where(gained, depth, mem.best_depth),
+        idle=jnp.where(gained, 0, mem.idle + 1),
         depth_hist=mem.depth_hist.at[mem.head].set(depth),
         contact_hist=mem.contact_hist.at[mem.head].set(contact),
         count=mem.count + 1,
@@ -437,15 +458,19 @@ def clearance_loss(cfg: InstallerConfig, geom: Geometry, cues: Cues) -> jax.Arra
 
 
 def stall(cfg: InstallerConfig, geom: Geometry, cues: Cues, mem: WatchMemory) -> jax.Array:
-    """In contact at every step of the window and less than `stall_progress` of depth gained over
-    it, while not seated. `mem` must already hold the current observation (`update_memory`)."""
+    """Not seated, and either in contact at every step of `stall_window` with less than
+    `stall_progress` of depth gained over it (pressed and not going in), or, with `idle_window`,
+    no new depth of `stall_progress` for that many steps, in contact or not (hesitating).
+    `mem` must already hold the current observation (`update_memory`)."""
     w = cfg.stall_window
     oldest = mem.depth_hist[mem.head % w]  # the slot about to be overwritten: W - 1 steps ago
     depth = cues.depth(geom)
     full = mem.count >= w
     progress = depth - oldest
     seated = depth > geom.full_depth - cfg.seated_tolerance
-    return full & jnp.all(mem.contact_hist) & (progress < cfg.stall_progress) & ~seated
+    pressed = full & jnp.all(mem.contact_hist) & (progress < cfg.stall_progress)
+    idle = (cfg.idle_window > 0) & (mem.idle >= cfg.idle_window)
+    return (pressed | idle) & ~seated
 
 
 def asymmetric_wedge(cfg: InstallerConfig, geom: Geometry, cues: Cues) -> jax.Array:

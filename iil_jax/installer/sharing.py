@@ -247,10 +247,12 @@ class ControlSharing:
             ss.enabled,
             ss.inside_start & ~ended,
         )
-        # a finished segment starts the count of re-insertions afresh: the installer's attempt
-        # was its own, not the agent's
+        # a finished segment starts the count of re-insertions and the idle clock afresh: the
+        # installer's attempt was its own, not the agent's
         watch = watch.replace(
-            entries=jnp.where(released, watch.entered.astype(jnp.int32), watch.entries)
+            entries=jnp.where(released, watch.entered.astype(jnp.int32), watch.entries),
+            idle=jnp.where(released, 0, watch.idle),
+            best_depth=jnp.where(released, new_cues.depth(geom), watch.best_depth),
         )
         must_replan = ~next_drives & (drives | ended)
 
