@@ -33,7 +33,7 @@ import jax
 import numpy as np
 import yaml
 
-from iil_jax import checkpoint
+from iil_jax import checkpoint, train
 from iil_jax.envs import BatchEnv, EnvConfig, WindowInsertionEnv
 from iil_jax.installer import judge
 from iil_jax.installer import predicates as P
@@ -64,8 +64,7 @@ def make_pilot(name: str, env: WindowInsertionEnv) -> tuple[judge.Pilot, dict]:
         if cfg.env.obs_mode != env.cfg.obs_mode:
             raise SystemExit(f"{name}: trained on obs_mode={cfg.env.obs_mode}, env has "
                              f"{env.cfg.obs_mode}; pass --obs-mode {cfg.env.obs_mode}")  # fmt: skip
-        horizon = getattr(cfg.agent, "horizon", None) or cfg.agent.policy.horizon
-        return judge.agent_pilot(agent, horizon), {"method": cfg.train.method}
+        return judge.agent_pilot(agent, train.chunk_horizon(cfg)), {"method": cfg.train.method}
     human = dataclasses.replace(P.InstallerConfig(), **P.HUMAN_AIM)
     if name == "demonstrator":
         return judge.expert_pilot(Installer.make(env, human)), {"aim": P.HUMAN_AIM}

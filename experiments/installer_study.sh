@@ -5,7 +5,8 @@
 #      takeover rate of each pilot as the policy under control sharing;
 #   2. the full method (configs/qc_fql.yaml, state observations, 20 demonstrations) trained for
 #      TRAIN_MIN minutes with the recalibrated installer, in parallel with step 1;
-#   3. the predicates judged for the trained agent as the pilot, and its takeover rate;
+#   3. the predicates judged for the agent after behaviour cloning and after training as the
+#      pilot, and its takeover rate;
 #   4. the trained policy exported (PyTorch + JAX) and evaluated on 256 held-out episodes.
 # Usage: bash experiments/installer_study.sh OUT_DIR [TRAIN_MIN] [extra --set overrides...]
 set -euo pipefail
@@ -13,26 +14,30 @@ out=${1:?usage: installer_study.sh OUT_DIR [TRAIN_MIN] [KEY=VALUE ...]}
 train_min=${2:-12}
 shift $(( $# > 1 ? 2 : 1 ))
 mkdir -p "$out"
+# whatever happens, one file to carry away: everything but the run directory's checkpoints
+trap 'tar -czf "$out.tar.gz" --exclude=runs -C "$(dirname "$out")" "$(basename "$out")"' EXIT
 export PYTHONUNBUFFERED=1
 # two JAX processes share the GPU: neither may take 75% of its memory up front
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 
 python -m iil_jax.train --config configs/qc_fql.yaml \
   --set env.impl=warp train.time_limit_min="$train_min" train.run_dir="$out/runs" \
-        train.checkpoint_buffer=false "$@" > "$out/train.log" 2>&1 &
+        train.checkpoint_buffer=false train.checkpoint_every=0 "$@" > "$out/train.log" 2>&1 &
 train_pid=$!
 
 python experiments/eval_predicates.py --impl warp --episodes 1024 --steps 600 \
   --pilots demonstrator,expert,noisy --settings before,default --sharing --sharing-steps 600 \
   --out "$out/eval_predicates_pilots.json" > "$out/eval_predicates_pilots.log" 2>&1 || true
 
-wait "$train_pid"
+wait "$train_pid" || echo "training exited with $?" >> "$out/train.log"
 run=$(ls -d "$out"/runs/*/ | head -n 1)
 cp "$run/metrics.jsonl" "$run/curves.png" "$run/final_eval.json" "$run/config.yaml" "$out/"
+# the agent after behaviour cloning (checkpoint 0) and at the end of training as pilots
 python experiments/eval_predicates.py --impl warp --episodes 1024 --steps 600 \
-  --pilots "run:$run" --settings before,default --sharing --sharing-steps 600 \
+  --pilots "run:${run}checkpoints/0,run:$run" --settings before,default --sharing \
+  --sharing-steps 600 \
   --out "$out/eval_predicates_agent.json" > "$out/eval_predicates_agent.log" 2>&1 || true
 python -m iil_jax.export "$run" --out "$out/policy" > "$out/export.log" 2>&1 || true
 python -m iil_jax.evaluate "$run" --episodes 256 --out "$out/eval_256.json" \
   > "$out/eval_256.log" 2>&1 || true
-echo "study done: $out"
+echo "study done: $out.tar.gz"
