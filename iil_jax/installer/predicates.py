@@ -453,7 +453,7 @@ def clearance_loss(cfg: InstallerConfig, geom: Geometry, cues: Cues) -> jax.Arra
     seated = depth > geom.full_depth - cfg.seated_tolerance
     misfit = clearance_overlap(geom, cues.pos_err, cues.rot_err) > cfg.misfit_tolerance
     approach = clearance_excess(cfg, geom, cues) > 0.0
-    forced = cues.lin_vel[..., 0] >= cfg.approach_speed
+    forced = (cfg.approach_speed <= 0.0) | (cues.lin_vel[..., 0] >= cfg.approach_speed)
     return jnp.where(depth > 0.0, misfit, approach) & forced & ~seated
 
 
