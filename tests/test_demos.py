@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from iil_jax.data import demos as D
+from iil_jax.envs import EnvConfig, WindowInsertionEnv
 from iil_jax.installer import expert as E
 from iil_jax.installer.rollouts import expert_rollout, init_carry
 from tests.test_sharing import KinematicBatchEnv
@@ -206,12 +207,14 @@ def test_a_scripted_rollout_saves_and_loads(env, tmp_path):
     eps = D.episodes_from_rollout(jax.device_get(rec), extras=("phase", "pivot_dir"))
     assert len(eps) >= 2
     path = D.save(tmp_path / "scripted", eps)
-    demos = D.load(path, env.observation_spec())
+    # the stand-in observes the privileged vector, as the env's privileged mode does
+    spec = WindowInsertionEnv(EnvConfig(obs_mode="privileged")).observation_spec()
+    demos = D.load(path, spec)
     assert demos.num_episodes == len(eps)
     ends = demos.episode_start + demos.episode_length - 1
     assert (demos.reward[ends] == 1.0).all() and demos.terminated[ends].all()
     summary = D.summary(demos)
-    assert summary["success_rate"] == 1.0 and summary["obs_modes"] == ["proprio", "state"]
+    assert summary["success_rate"] == 1.0 and summary["obs_modes"] == ["privileged", "proprio"]
     shutil.rmtree(path)
 
 

@@ -41,7 +41,7 @@ class KinematicBatchEnv:
         state = jnp.concatenate(
             [proprio, pos * 100.0, rot / DEG5, vel, jnp.zeros(9), jnp.log1p(force / 10.0)]
         )
-        return {"proprio": proprio, "state": state.astype(jnp.float32)}
+        return {"proprio": proprio, "privileged": state.astype(jnp.float32)}
 
     def _world(self, pos, rot, vel, force, step, reward, flags):
         depth = self.geom.full_depth + pos[0]
@@ -62,7 +62,7 @@ class KinematicBatchEnv:
                 "step": step,
                 **{k: f32(v) for k, v in flags.items()},
                 "terminal_obs": obs,
-                "privileged": obs["state"],  # what the installer reads, as from the real env
+                "privileged": obs["privileged"],  # what the installer reads, as the real env's
             },
         )
 
@@ -161,7 +161,7 @@ def test_takeover_before_entry_hands_back_squared_up(installer):
     assert not np.allclose(actions[start:back], PUSH)
     np.testing.assert_allclose(actions[back], PUSH)
     # handed back before the opening, squared up
-    np.testing.assert_array_less(out["transition"]["obs"]["state"][back, 0, 18], -6.0 + 0.5)
+    np.testing.assert_array_less(out["transition"]["obs"]["privileged"][back, 0, 18], -6.0 + 0.5)
     # the agent is told to re-plan when control comes back, not before
     replan = out["agent_must_replan"][:, 0]
     assert replan[back - 1] and not replan[: back - 1].any()
@@ -184,7 +184,7 @@ def test_takeover_inside_hands_back_once_the_recovery_is_done(installer):
     interv = out["transition"]["intervened"][:, 0]
     start = int(np.argmax(interv))
     assert start >= 1
-    depth_at_start = out["transition"]["obs"]["state"][start, 0, 18] / 100.0 + 0.06
+    depth_at_start = out["transition"]["obs"]["privileged"][start, 0, 18] / 100.0 + 0.06
     assert depth_at_start > 0.0
     assert out["metrics"]["installer/trigger/clearance_loss"][start, 0] == 1.0
     done = out["done"][:, 0]
