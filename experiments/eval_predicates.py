@@ -123,6 +123,9 @@ def main() -> None:
     )
     p.add_argument("--sharing", action="store_true", help="also measure takeover rates")
     p.add_argument("--sharing-steps", type=int, default=300)
+    p.add_argument(
+        "--sharing-settings", default=None, help="settings measured under sharing (default: all)"
+    )
     p.add_argument("--out", default=None, help="JSON file for the full results")
     p.add_argument(
         "--save-rollouts",
@@ -192,7 +195,8 @@ def main() -> None:
                 )
             )
             row = {"judged": judge.judge(fired, rec["hazard"], rec["live"], rec["seated"])}
-            if args.sharing:
+            shared_settings = (args.sharing_settings or ",".join(settings)).split(",")
+            if args.sharing and name in shared_settings:
                 sharing = ControlSharing(Installer.make(env, watch), benv)
                 t1 = time.perf_counter()
                 shared_run = jax.jit(
@@ -220,7 +224,7 @@ def main() -> None:
         for name, row in entry["by_setting"].items():
             for pred, j in row["judged"].items():
                 extra = ""
-                if args.sharing and pred == "any":
+                if "sharing" in row and pred == "any":
                     extra = f"   {row['sharing']['intervention_rate']:.2%}"
                 print(f"{name:<10} {pred:<22} {j['fired']:>6} {j['precision']:>6.2f} "
                       f"{j['recall']:>6.2f}{extra}")  # fmt: skip

@@ -35,7 +35,7 @@ cp "$run/metrics.jsonl" "$run/curves.png" "$run/final_eval.json" "$run/config.ya
 # the agent after behaviour cloning (checkpoint 0) and at the end of training as pilots
 python experiments/eval_predicates.py --impl warp --episodes 1024 --steps 600 \
   --pilots "run:${run}checkpoints/0,run:$run" --settings before,default --sharing \
-  --sharing-steps 600 \
+  --sharing-steps 600 --sharing-settings default \
   --out "$out/eval_predicates_agent.json" > "$out/eval_predicates_agent.log" 2>&1 || true
 python -m iil_jax.export "$run" --out "$out/policy" > "$out/export.log" 2>&1 || true
 python -m iil_jax.evaluate "$run" --episodes 256 --out "$out/eval_256.json" \
