@@ -17,6 +17,8 @@ mkdir -p "$out"
 # whatever happens, one file to carry away: everything but the run directory's checkpoints
 trap 'tar -czf "$out.tar.gz" --exclude=runs -C "$(dirname "$out")" "$(basename "$out")"' EXIT
 export PYTHONUNBUFFERED=1
+# run from the checkout's root: the experiments import iil_jax from it when it is not installed
+export PYTHONPATH="${PYTHONPATH:+$PYTHONPATH:}$(pwd)"
 # two JAX processes share the GPU: neither may take 75% of its memory up front
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 
@@ -27,6 +29,7 @@ train_pid=$!
 
 python experiments/eval_predicates.py --impl warp --episodes 1024 --steps 600 \
   --pilots demonstrator,expert,noisy --settings before,default --sharing --sharing-steps 600 \
+  --sharing-settings "${STUDY_SHARING_SETTINGS:-before,default}" \
   --out "$out/eval_predicates_pilots.json" > "$out/eval_predicates_pilots.log" 2>&1 || true
 
 wait "$train_pid" || echo "training exited with $?" >> "$out/train.log"
