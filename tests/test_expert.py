@@ -92,7 +92,12 @@ def wedged(installer, jit_env):
 
 
 def test_wedged_states_are_wedged(installer, wedged):
-    cfg, geom = installer.cfg, installer.geom
+    geom = installer.geom
+    # the wedge's geometry and load as the cues see them, at any approach speed and from the
+    # hazard's 40 N (the default installer's alarms wait for a panel driven in, or 100 N)
+    cfg = dataclasses.replace(
+        installer.cfg, approach_speed=0.0, wedge_alarm_force=installer.cfg.wedge_force
+    )
     for state in wedged:
         c = installer.observe(state)
         assert 0.0 < float(c.depth(geom)) < geom.full_depth - 0.01  # mid-depth
