@@ -312,7 +312,9 @@ def _verify(out_dir: Path, agent: Any, spec: dict[str, Any], obs_spec: ObsSpec) 
     for name in spec["networks"]:
         cases = [noise, None] if spec["networks"][name]["type"] == "gaussian" else [noise]
         for z in cases:
-            want = np.asarray(jax_actions(agent, name, obs, z))
+            # full float32 matmuls: a GPU's default (TF32) is ~1e-3 off, not the export's error
+            with jax.default_matmul_precision("highest"):
+                want = np.asarray(jax_actions(agent, name, obs, z))
             with torch.no_grad():
                 net = getattr(policy, name)
                 got = net(obs_t, None if z is None else torch.from_numpy(z)).numpy()

@@ -486,7 +486,7 @@ def run(
         if tc.bc_steps:
             t0 = time.perf_counter()
             agent, info = phases.update(
-                agent, offline, online, _split(key_train, 2)[1], tc.bc_steps, True
+                agent, offline, online, _split(key_train, 2)[1], tc.bc_steps, True, False
             )
             info = jax.device_get(info)
             for i, seed in enumerate(seeds):

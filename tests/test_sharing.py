@@ -201,6 +201,20 @@ def test_takeover_inside_hands_back_once_the_recovery_is_done(installer):
     assert out["agent_must_replan"][back - 1, 0] and out["agent_must_replan"][end, 0]
 
 
+def test_an_idle_stall_is_handed_back_once_corrected(installer):
+    """An agent that hovers before the buck sets off the idle stall; the installer squares the
+    panel up and hands back after its shortest segment instead of waiting for new depth."""
+    hover = np.array([0, 0, 0, 0, 0, 0, 1.0], np.float32)
+    out = run_fake(installer, hover, 70)
+    interv = out["transition"]["intervened"][:, 0]
+    start = int(np.argmax(interv))
+    assert start >= installer.cfg.idle_window
+    assert out["metrics"]["installer/trigger/stall"][start, 0] == 1.0
+    back = start + int(np.argmin(interv[start:]))
+    assert back > start and back - start <= installer.cfg.min_takeover_steps + 5
+    assert not interv[back : back + installer.cfg.idle_window - 5].any()  # the clock restarted
+
+
 def test_disabled_worlds_only_watch(installer):
     out = run_fake(installer, PUSH, 16, enabled=jnp.array([False]), rot_deg=(0, 0, 5))
     assert not out["transition"]["intervened"].any()

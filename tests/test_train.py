@@ -98,7 +98,7 @@ def test_a_seed_sweep_traces_every_phase_with_the_arguments_run_passes():
     agent, online, collector = jax.eval_shape(phases.init, key_init)
     offline, stats = jax.eval_shape(phases.stage_one, key_demo)
     agent, _ = jax.eval_shape(
-        lambda a, k: phases.update(a, offline, online, k, 2, True), agent, key_train
+        lambda a, k: phases.update(a, offline, online, k, 2, True, False), agent, key_train
     )
     online, collector, out = jax.eval_shape(
         lambda a, k, on: phases.collect(a, online, collector, k, 3, on, jnp.asarray(2)),
@@ -107,7 +107,7 @@ def test_a_seed_sweep_traces_every_phase_with_the_arguments_run_passes():
         jnp.asarray(True),
     )
     agent, _ = jax.eval_shape(
-        lambda a, k: phases.update(a, offline, online, k, 2, False), agent, key_train
+        lambda a, k: phases.update(a, offline, online, k, 2, False, True), agent, key_train
     )
     result = jax.eval_shape(phases.evaluate, agent, jax.random.key(0))
     for leaves in (stats, out, result):

@@ -56,7 +56,8 @@ def test_long_random_rollout_stays_finite_and_resets(batch_env, jit_batch):
     out = []
     for a in actions:  # a test may loop in Python: the compiled step is what is under test
         state = step(state, a)
-        info = {k: v for k, v in state.info.items() if k != "rng"}  # typed keys: not numpy
+        # typed keys are not numpy
+        info = {k: v for k, v in state.info.items() if k not in ("rng", "obs_rng")}
         out.append(jax.tree.map(np.asarray, (state.obs, state.reward, state.done, info)))
     obs, reward, done, info = jax.tree.map(lambda *x: np.stack(x), *out)
     chex.assert_tree_all_finite((obs, reward, info["terminal_obs"], state.data.qpos))

@@ -236,7 +236,7 @@ class ControlSharing:
         seg = jnp.where(ended, 0, seg)
         trigger = jnp.where(ended, -1, ss.trigger)
         fired_next = self._fired(new_cues, watch)
-        next_drives, seg, trigger, expert_mem, _, released, inside_start = self._decide(
+        next_drives, seg, trigger, expert_mem, started, released, inside_start = self._decide(
             fired_next,
             drives_reset,
             seg,
@@ -247,12 +247,15 @@ class ControlSharing:
             ss.enabled,
             ss.inside_start & ~ended,
         )
-        # a finished segment starts the count of re-insertions and the idle clock afresh: the
-        # installer's attempt was its own, not the agent's
+        # a finished segment starts the count of re-insertions afresh: the installer's attempt
+        # was its own, not the agent's. The idle clock restarts when a segment starts (its cue
+        # has been acted on: it clears, so the installer hands back once its correction is done
+        # unless the stall persists for another idle window) and when it ends
+        restart = started | released
         watch = watch.replace(
             entries=jnp.where(released, watch.entered.astype(jnp.int32), watch.entries),
-            idle=jnp.where(released, 0, watch.idle),
-            best_depth=jnp.where(released, new_cues.depth(geom), watch.best_depth),
+            idle=jnp.where(restart, 0, watch.idle),
+            best_depth=jnp.where(restart, new_cues.depth(geom), watch.best_depth),
         )
         must_replan = ~next_drives & (drives | ended)
 
