@@ -72,6 +72,13 @@ def raw_abstract(abstract: Any) -> Any:
     return jax.eval_shape(to_raw, abstract)
 
 
+def on_this_device(abstract: Any) -> Any:
+    """`abstract` (ShapeDtypeStructs) placed on this process's first device, so a checkpoint
+    written on another machine (a GPU's topology) restores here (e.g. on a CPU)."""
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=device), abstract)
+
+
 def from_raw(raw: Any, abstract: Any) -> Any:
     """Inverse of `to_raw`, guided by the abstract (typed) tree."""
 
@@ -420,7 +427,7 @@ def load_policy(path: str | Path) -> tuple[Any, Any]:
         raise CheckpointError(f"{agent_dir}: unreadable (its array metadata is missing or corrupt)")
     _check_shapes(saved, raw_abstract(abstract), "agent", agent_dir)
     try:
-        raw = ckptr.restore(agent_dir, raw_abstract(abstract))
+        raw = ckptr.restore(agent_dir, on_this_device(raw_abstract(abstract)))
     except Exception as e:
         raise CheckpointError(
             f"{agent_dir}: could not be restored ({str(e).splitlines()[0]})"
