@@ -106,7 +106,7 @@ train:
   checkpoint_every: 0
   checkpoint_buffer: false
   time_limit_min: 7.0
-  run_dir: /tmp/study/runs
+  run_dir: OUT/runs
   tensorboard: false
 agent:
   horizon: 10
