@@ -13,7 +13,8 @@ sharing with each setting, for its takeover (intervention) rate.
 Pilots: `demonstrator` (the scripted expert with the human aim of Stage I), `expert` (perfect
 aim), `noisy` or `noisy:SIGMA` (the demonstrator with N(0, SIGMA^2) action noise, 0.3 by
 default: a stand-in for an imperfect learned policy), `push` (a straight push), or
-`run:RUN_DIR` (a trained checkpoint's agent, executing its chunks as in training).
+`run:RUN_DIR` (a trained checkpoint's agent, executing its chunks as in training; a policy or
+export directory works too).
 
 Examples:
   python experiments/eval_predicates.py --episodes 64 --steps 300          # CPU, ~30 min
@@ -60,7 +61,10 @@ SETTINGS = {"before": BEFORE, "default": {}}
 def make_pilot(name: str, env: WindowInsertionEnv) -> tuple[judge.Pilot, dict]:
     """(pilot, description) for a pilot name (see the module docstring)."""
     if name.startswith("run:"):
-        cfg, agent = checkpoint.restore_agent(name[4:])
+        path = name[4:]
+        # a run directory (or one of its checkpoints), or a policy / export directory
+        load = checkpoint.load_policy if checkpoint.policy_dir(path) else checkpoint.restore_agent
+        cfg, agent = load(path)
         if cfg.env.obs_mode != env.cfg.obs_mode:
             raise SystemExit(f"{name}: trained on obs_mode={cfg.env.obs_mode}, env has "
                              f"{env.cfg.obs_mode}; pass --obs-mode {cfg.env.obs_mode}")  # fmt: skip

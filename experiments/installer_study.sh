@@ -7,8 +7,11 @@
 #      TRAIN_MIN minutes with the recalibrated installer, in parallel with step 1;
 #   3. the predicates judged for the agent after behaviour cloning and after training as the
 #      pilot, and its takeover rate;
-#   4. the trained policy exported (PyTorch + JAX) and evaluated on 256 held-out episodes.
+#   4. the trained policy exported (PyTorch + the JAX policy directory), before step 3.
 # Usage: bash experiments/installer_study.sh OUT_DIR [TRAIN_MIN] [extra --set overrides...]
+# Environment: STUDY_PILOTS (step 1's pilots; empty skips step 1), STUDY_ALSO (configs trained
+# beside step 2 with the same time limit and overrides, e.g. "hil_serl qc_fql_no_interv": their
+# curves and final evaluations land in OUT_DIR/<config>/).
 set -euo pipefail
 out=${1:?usage: installer_study.sh OUT_DIR [TRAIN_MIN] [KEY=VALUE ...]}
 train_min=${2:-12}
@@ -22,25 +25,41 @@ export PYTHONPATH="${PYTHONPATH:+$PYTHONPATH:}$(pwd)"
 # two JAX processes share the GPU: neither may take 75% of its memory up front
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 
-python -m iil_jax.train --config configs/qc_fql.yaml \
-  --set env.impl=warp train.time_limit_min="$train_min" train.run_dir="$out/runs" \
-        train.checkpoint_buffer=false train.checkpoint_every=0 "$@" > "$out/train.log" 2>&1 &
-train_pid=$!
+train() {  # CONFIG RUN_ROOT LOG
+  python -m iil_jax.train --config "configs/$1.yaml" \
+    --set env.impl=warp train.time_limit_min="$train_min" train.run_dir="$2" \
+          train.checkpoint_buffer=false train.checkpoint_every=0 "${overrides[@]}" > "$3" 2>&1
+}
+collect() {  # RUN_ROOT DEST: the run's curves and final evaluation
+  local run
+  run=$(ls -d "$1"/*/ | head -n 1)
+  cp "$run/metrics.jsonl" "$run/curves.png" "$run/final_eval.json" "$run/config.yaml" "$2/"
+}
+overrides=("$@")
+train qc_fql "$out/runs" "$out/train.log" &
+pids=($!)
+for other in ${STUDY_ALSO:-}; do
+  mkdir -p "$out/$other"
+  train "$other" "$out/$other/runs" "$out/$other/train.log" &
+  pids+=($!)
+done
 
-python experiments/eval_predicates.py --impl warp --episodes 1024 --steps 600 \
-  --pilots demonstrator,expert,noisy --settings before,default --sharing --sharing-steps 600 \
-  --sharing-settings "${STUDY_SHARING_SETTINGS:-before,default}" \
-  --out "$out/eval_predicates_pilots.json" > "$out/eval_predicates_pilots.log" 2>&1 || true
+pilots=${STUDY_PILOTS-demonstrator,expert,noisy}
+if [[ -n "$pilots" ]]; then
+  python experiments/eval_predicates.py --impl warp --episodes 1024 --steps 600 \
+    --pilots "$pilots" --settings before,default --sharing --sharing-steps 600 \
+    --sharing-settings "${STUDY_SHARING_SETTINGS:-before,default}" \
+    --out "$out/eval_predicates_pilots.json" > "$out/eval_predicates_pilots.log" 2>&1 || true
+fi
 
-wait "$train_pid" || echo "training exited with $?" >> "$out/train.log"
+for pid in "${pids[@]}"; do wait "$pid" || echo "a training run exited with $?" >> "$out/train.log"; done
 run=$(ls -d "$out"/runs/*/ | head -n 1)
-cp "$run/metrics.jsonl" "$run/curves.png" "$run/final_eval.json" "$run/config.yaml" "$out/"
+collect "$out/runs" "$out"
+for other in ${STUDY_ALSO:-}; do collect "$out/$other/runs" "$out/$other" || true; done
+python -m iil_jax.export "$run" --out "$out/policy" > "$out/export.log" 2>&1 || true
 # the agent after behaviour cloning (checkpoint 0) and at the end of training as pilots
 python experiments/eval_predicates.py --impl warp --episodes 1024 --steps 600 \
   --pilots "run:${run}checkpoints/0,run:$run" --settings before,default --sharing \
   --sharing-steps 600 --sharing-settings default \
   --out "$out/eval_predicates_agent.json" > "$out/eval_predicates_agent.log" 2>&1 || true
-python -m iil_jax.export "$run" --out "$out/policy" > "$out/export.log" 2>&1 || true
-python -m iil_jax.evaluate "$run" --episodes 256 --out "$out/eval_256.json" \
-  > "$out/eval_256.log" 2>&1 || true
 echo "study done: $out.tar.gz"

@@ -15,14 +15,19 @@ array handlers take plain arrays). Restoring needs the abstract structure of the
 trainer builds from the saved config with ``jax.eval_shape``, so a checkpoint from a different
 config or code version fails with a message naming what does not match, never a silent reshape.
 
-A *policy directory* (`save_policy` / `load_policy`) is the agent alone, for acting and
+A *policy directory* (`save_policy` / `load_policy`) is what one seed's agent acts with, for
 evaluation without the trainer:
 
     meta.json   format, method, agent kind, the resolved config, and where the agent came from
-    agent/      the agent pytree of one seed (Orbax StandardSave, keys as raw uint32 data)
+    agent/      the parameters `sample_actions` reads (the agent's ``acting_paths``: QC-FQL's
+                one-step student, SAC's actor), as a flat Orbax item keyed by their paths
 
-It is restored against ``jax.eval_shape`` of the agent class's own ``create`` on the env's
-observation spec, so loading builds no replay buffer, batched env state or Stage I program.
+The critics, target networks, optimiser states and (for QC-FQL) the flow teacher stay in the
+run's checkpoints: a state-mode QC-FQL policy is about a tenth of its agent. Loading restores
+against ``jax.eval_shape`` of the agent class's own ``create`` on the env's observation spec (no
+replay buffer, batched env state or Stage I program is built) and fills every leaf it did not
+keep with NaN (floats) or zeros, so the loaded agent acts exactly as the saved one and cannot be
+trained on by mistake: a learner update from it is NaN at once.
 """
 
 from __future__ import annotations
@@ -40,7 +45,7 @@ from mujoco import mjx
 
 FORMAT_VERSION = 1
 CHECKPOINT_DIR = "checkpoints"
-POLICY_FORMAT = "iil_jax.policy/1"
+POLICY_FORMAT = "iil_jax.policy/2"  # 1 held the whole agent
 POLICY_META = "meta.json"
 POLICY_AGENT = "agent"
 EXPORT_JAX_DIR = "jax"  # where `python -m iil_jax.export` puts the policy directory
@@ -318,10 +323,34 @@ def policy_dir(path: str | Path) -> Path | None:
     return None
 
 
+def _acting(raw: Any, paths: tuple[tuple[str, ...], ...]) -> dict[str, Any]:
+    """{"a.b.c": leaf} of the leaves of `raw` under any of `paths` (key-path name prefixes)."""
+    out = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(raw)[0]:
+        names = tuple(str(getattr(e, "key", getattr(e, "name", e))) for e in path)
+        if any(names[: len(p)] == p for p in paths):
+            out[".".join(names)] = leaf
+    return out
+
+
+def _fill_acting(acting: dict[str, Any], abstract_raw: Any, paths) -> Any:
+    """The raw tree shaped like `abstract_raw`: `acting`'s leaves where kept, else NaN/zeros."""
+
+    def leaf(path, a):
+        names = ".".join(str(getattr(e, "key", getattr(e, "name", e))) for e in path)
+        if names in acting:
+            return acting[names]
+        fill = jnp.nan if jnp.issubdtype(a.dtype, jnp.floating) else 0
+        return jnp.full(a.shape, fill, a.dtype)
+
+    return jax.tree_util.tree_map_with_path(leaf, abstract_raw)
+
+
 def save_policy(
     directory: str | Path, cfg: Any, agent: Any, info: dict[str, Any] | None = None
 ) -> Path:
-    """Writes one seed's `agent` and its config `cfg` as a policy directory; returns it.
+    """Writes what one seed's `agent` acts with, and its config `cfg`, as a policy directory;
+    returns it.
 
     `info` (JSON-ready: e.g. the run, epoch, env steps and seed it came from) is kept in
     ``meta.json``. A seed sweep's agent is refused: slice one seed first
@@ -368,7 +397,7 @@ def save_policy(
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir(parents=True)
     with ocp.StandardCheckpointer() as ckptr:
-        ckptr.save(staging / POLICY_AGENT, raw)
+        ckptr.save(staging / POLICY_AGENT, _acting(raw, agent.acting_paths))
         ckptr.wait_until_finished()
     (staging / POLICY_META).write_text(json.dumps(meta, indent=1) + "\n")
     if directory.exists():
@@ -417,6 +446,8 @@ def load_policy(path: str | Path) -> tuple[Any, Any]:
     if not agent_dir.is_dir():
         raise CheckpointError(f"{agent_dir}: missing (a partial policy directory?)")
     abstract = abstract_policy(cfg)
+    abstract_raw = raw_abstract(abstract)
+    abstract_acting = _acting(abstract_raw, abstract.acting_paths)
     ckptr = ocp.StandardCheckpointer()
     try:
         saved = ckptr.metadata(agent_dir)
@@ -425,14 +456,14 @@ def load_policy(path: str | Path) -> tuple[Any, Any]:
         raise CheckpointError(f"{agent_dir}: unreadable ({str(e).splitlines()[0]})") from e
     if saved is None or not _flat_shapes(getattr(saved, "tree", saved)):
         raise CheckpointError(f"{agent_dir}: unreadable (its array metadata is missing or corrupt)")
-    _check_shapes(saved, raw_abstract(abstract), "agent", agent_dir)
+    _check_shapes(saved, abstract_acting, "agent", agent_dir)
     try:
-        raw = ckptr.restore(agent_dir, on_this_device(raw_abstract(abstract)))
+        raw = ckptr.restore(agent_dir, on_this_device(abstract_acting))
     except Exception as e:
         raise CheckpointError(
             f"{agent_dir}: could not be restored ({str(e).splitlines()[0]})"
         ) from e
-    agent = from_raw(raw, abstract)
+    agent = from_raw(_fill_acting(raw, abstract_raw, abstract.acting_paths), abstract)
     if not all(
         np.isfinite(np.asarray(x)).all()
         for x in jax.tree.leaves(raw)

@@ -197,10 +197,12 @@ def test_policy_round_trip_acts_as_the_saved_agent(policy, tmp_path):
     assert meta["epoch"] == 7 and meta["config"] == config_lib.to_dict(cfg)
     restored_cfg, restored = ckpt.load_policy(d)
     assert restored_cfg == cfg and type(restored) is type(agent)
-    for a, b in zip(
-        jax.tree.leaves(ckpt.to_raw(restored)), jax.tree.leaves(ckpt.to_raw(agent)), strict=True
-    ):
-        np.testing.assert_array_equal(a, b)
+    # the student's parameters come back exactly; the learner's parts were not kept (NaN)
+    np.testing.assert_equal(
+        jax.device_get(restored.params["actor"]), jax.device_get(agent.params["actor"])
+    )
+    for part in (restored.params["critic"], restored.params["flow"], restored.target_critic):
+        assert all(np.isnan(x).all() for x in jax.tree.leaves(part))
     obs = jax.tree.map(lambda x: jnp.linspace(-1, 1, x.size).reshape(x.shape), example)
     key = jax.random.key(11)
     np.testing.assert_array_equal(_act(restored, obs, key), _act(agent, obs, key))

@@ -68,6 +68,12 @@ class FlowBCAgent(struct.PyTreeNode):
         """Gradient steps taken (the wrapped policy's counter)."""
         return self.policy.step
 
+    @property
+    def acting_paths(self) -> tuple[tuple[str, ...], ...]:
+        """What `sample_actions` reads: the flow teacher or the one-step student."""
+        net = "flow" if self.config.act_with == "teacher" else "actor"
+        return (("policy", "params", net),)
+
     @classmethod
     def create(
         cls,

@@ -115,6 +115,9 @@ class QCFQLAgent(struct.PyTreeNode):
     config: QCFQLConfig = struct.field(pytree_node=False)
     act_dim: int = struct.field(pytree_node=False)
 
+    # what `sample_actions` reads: all a policy directory keeps (`checkpoint.save_policy`)
+    acting_paths = (("params", "actor"),)
+
     # ------------------------------------------------------------------------------ networks
     @property
     def chunk_dim(self) -> int:

@@ -120,6 +120,9 @@ class SACAgent(struct.PyTreeNode):
     config: SACConfig = struct.field(pytree_node=False)
     act_dim: int = struct.field(pytree_node=False)
 
+    # what `sample_actions` reads: all a policy directory keeps (`checkpoint.save_policy`)
+    acting_paths = (("params", "actor"),)
+
     @property
     def actor_net(self) -> GaussianPolicy:
         c = self.config
