@@ -316,7 +316,7 @@ def abstract_policy(cfg: Any) -> Any:
 def policy_dir(path: str | Path) -> Path | None:
     """The policy directory `path` is (``meta.json`` + ``agent/``) or holds as ``jax/`` (an
     export directory), else None."""
-    path = Path(path)
+    path = Path(path).absolute()  # Orbax reads a relative path's metadata as missing
     for d in (path, path / EXPORT_JAX_DIR):
         if (d / POLICY_META).is_file():
             return d

@@ -188,7 +188,7 @@ def _act(agent, obs, key):
     return agent.sample_actions(obs, key)
 
 
-def test_policy_round_trip_acts_as_the_saved_agent(policy, tmp_path):
+def test_policy_round_trip_acts_as_the_saved_agent(policy, tmp_path, monkeypatch):
     cfg, agent, example = policy
     d = ckpt.save_policy(tmp_path / "policy", cfg, agent, {"run": "r", "epoch": 7, "seed": 3})
     assert sorted(p.name for p in d.iterdir()) == [ckpt.POLICY_AGENT, ckpt.POLICY_META]
@@ -213,6 +213,8 @@ def test_policy_round_trip_acts_as_the_saved_agent(policy, tmp_path):
     assert ckpt.policy_dir(export_dir) == export_dir / ckpt.EXPORT_JAX_DIR
     assert ckpt.load_policy(export_dir)[0] == cfg
     assert not list(tmp_path.glob("**/*.partial"))
+    monkeypatch.chdir(tmp_path)  # a relative path loads too (Orbax needs an absolute one)
+    assert ckpt.load_policy("export")[0] == cfg
 
 
 def test_policy_save_refuses_a_sweep_and_foreign_directories(policy, tmp_path):
