@@ -6,6 +6,8 @@ the real MJX batch env for jit hygiene and finiteness."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -205,6 +207,8 @@ def test_an_idle_stall_is_handed_back_once_corrected(installer):
     """An agent that hovers before the buck sets off the idle stall; the installer squares the
     panel up and hands back after its shortest segment instead of waiting for new depth."""
     hover = np.array([0, 0, 0, 0, 0, 0, 1.0], np.float32)
+    # a 3 s idle window keeps the scan short (the default waits 10 s)
+    installer = Installer.make(installer.env, dataclasses.replace(installer.cfg, idle_window=30))
     out = run_fake(installer, hover, 70)
     interv = out["transition"]["intervened"][:, 0]
     start = int(np.argmax(interv))
@@ -216,7 +220,7 @@ def test_an_idle_stall_is_handed_back_once_corrected(installer):
 
 
 def test_disabled_worlds_only_watch(installer):
-    out = run_fake(installer, PUSH, 16, enabled=jnp.array([False]), rot_deg=(0, 0, 5))
+    out = run_fake(installer, PUSH, 40, enabled=jnp.array([False]), rot_deg=(0, 0, 5))
     assert not out["transition"]["intervened"].any()
     assert not out["metrics"]["installer/takeover_start"].any()
     fired = lambda name: out["metrics"][f"installer/fired/{name}"][:, 0]

@@ -73,11 +73,14 @@ class InstallerConfig:
     # not fit is being forced (a person sees it driven at the jamb); slower, it is not yet a
     # clearance loss (0: any speed). The human-aim demonstrator pushes at <= 0.06 m/s and
     # recovers from every skewed entry on its own (experiments/RESULTS.md, eval_predicates)
-    stall_window: int = 10  # steps (1 s) over which insertion must progress while in contact
+    stall_window: int = 30  # steps (3 s) over which insertion must progress while in contact:
+    # a person calls a push stuck after seconds, not one; a trained agent's slow, careful
+    # insertions press for 1-2 s with little gain and seat unaided (RESULTS.md, eval_predicates)
     stall_progress: float = 0.002  # m of depth gained over the window that counts as progress
-    idle_window: int = 40  # steps (4 s) without a new `stall_progress` of depth, in contact or
-    # not, after which the insertion counts as stalled too (0: off): a hesitating or wandering
-    # pilot; the demonstrator gains depth faster than that, episodes last 3.6-7.3 s
+    idle_window: int = 100  # steps (10 s) without a new `stall_progress` of depth, in contact
+    # or not, after which the insertion counts as stalled too (0: off): a hesitating or
+    # wandering pilot (it still catches every failed episode of the noisy:0.08 pilot; the
+    # demonstrator's episodes last 3.6-7.3 s)
     seated_tolerance: float = 0.002  # m short of full depth that counts as seated (no stall)
     wedge_force: float = 40.0  # N on the jamb pair (left+right or head+sill) that counts as
     # loaded for the excess-wedge hazard
@@ -90,7 +93,8 @@ class InstallerConfig:
     slip_warn: float = 0.0025  # m of panel slip on the cup: half the env's loss limit (5 mm)
     slip_warn_deg: float = 2.5  # deg of panel slip on the cup: half the env's loss limit (5 deg)
     entered_depth: float = 0.005  # m of depth beyond which the panel counts as entered
-    max_reinsertions: int = 3  # re-entries (after backing out) in one episode before takeover
+    max_reinsertions: int = 4  # re-entries (after backing out) in one episode before takeover
+    # (at 3, 8 of 10 firings on a trained agent were on episodes it then seated cleanly)
     # --- hazards (what would damage panel, buck or cup)
     damage_force: float = 300.0  # N on any buck surface: twice what a full 25 mm OSC push
     # presses with (~150 N); careful insertions stay below ~100 N (expert, measured)
