@@ -383,8 +383,9 @@ def write_video(frames: list, path: Path, fps: float, repeats: list[int] | None 
 
 
 def video(cfg, agent, key, condition: Condition, episodes: int, n_total: int,
-          path: Path, size: int) -> dict[str, Any]:  # fmt: skip
-    """Rolls out `episodes` episodes and writes them, one after the other, to `path`."""
+          path: Path, size: int, stride: int = 1) -> dict[str, Any]:  # fmt: skip
+    """Rolls out `episodes` episodes and writes them, one after the other, to `path`: every
+    `stride`-th control step (and the last), each frame shown for `stride` steps (real time)."""
     rollout = make_video_rollout(cfg, n_total, min(episodes, n_total))
     rec = jax.device_get(rollout(agent, key, *condition.arrays()))
     draw = make_drawer(cfg, size)
@@ -397,7 +398,7 @@ def video(cfg, agent, key, condition: Condition, episodes: int, n_total: int,
             seated = bool(rec["success"][e])
             outcomes.append({"episode": e, "steps": t_end - 1, "seated": seated})
             images = draw(rec["qpos"][:t_end, e])
-            for t in range(t_end):
+            for t in sorted({*range(0, t_end, stride), t_end - 1}):
                 caption = (
                     f"ep {e + 1}  t {t * dt:4.1f} s  depth {rec['depth'][t, e] * 1000:5.1f} mm  "
                     f"F {rec['force'][t, e]:5.0f} N  takeover off"  # the policy acts alone
@@ -406,7 +407,7 @@ def video(cfg, agent, key, condition: Condition, episodes: int, n_total: int,
                     caption += "  SEATED" if seated else "  not seated"
                 third = None if view is None else view(rec["qpos"][t, e])
                 frames.append(compose(images["wrist"][t], images["side"][t], caption, third))
-                repeats.append(1 if t < t_end - 1 else HOLD_LAST)
+                repeats.append(min(stride, t_end - 1 - t) if t < t_end - 1 else HOLD_LAST)
     finally:
         if view is not None:
             view.close()
@@ -417,6 +418,7 @@ def video(cfg, agent, key, condition: Condition, episodes: int, n_total: int,
         "frames": len(frames),
         "duration_s": sum(repeats) * dt,
         "size": size,
+        "stride": stride,
         "third_person": view is not None,
     }
 
@@ -503,6 +505,7 @@ def evaluate_checkpoint(
     video_path: str | Path | None = None,
     video_episodes: int = 2,
     video_size: int = 256,
+    video_stride: int = 1,
 ) -> dict[str, Any]:
     """Restores `source` (a run or a policy directory), evaluates it and returns the report
     (see the module docstring).
@@ -562,7 +565,7 @@ def evaluate_checkpoint(
         i = chosen[0]
         result["video"] = video(
             cfg, _seed_slice(agent, i, len(seeds)), key, condition, video_episodes,
-            episodes, Path(video_path), video_size,
+            episodes, Path(video_path), video_size, video_stride,
         )  # fmt: skip
         result["video"]["seed"] = seeds[i]
     return result
@@ -645,6 +648,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--video", default=None, help="also write a rollout video (.gif or .mp4)")
     p.add_argument("--video-episodes", type=int, default=2, help="episodes in the video")
     p.add_argument("--video-size", type=int, default=256, help="pixels per camera view")
+    p.add_argument(
+        "--video-stride", type=int, default=1, help="draw every k-th control step (smaller files)"
+    )
     p.add_argument("--no-compile-cache", action="store_true", help="do not use ~/.cache/iil_jax")
     args = p.parse_args(argv)
     if not args.no_compile_cache:  # as in `iil_jax.train`: a second evaluation starts in seconds
@@ -656,11 +662,13 @@ def main(argv: list[str] | None = None) -> int:
             rot_offset_deg=args.rot_offset and _triple(args.rot_offset, "--rot-offset"),
             friction=args.friction,
         )
-        if args.video_episodes < 1 or args.video_size < 8:
-            raise config_lib.ConfigError("--video-episodes >= 1 and --video-size >= 8 needed")
+        if args.video_episodes < 1 or args.video_size < 8 or args.video_stride < 1:
+            raise config_lib.ConfigError(
+                "--video-episodes >= 1, --video-size >= 8 and --video-stride >= 1 needed"
+            )
         result = evaluate_checkpoint(
             args.source, args.episodes, condition, args.seed_index, args.checkpoint_step,
-            args.video, args.video_episodes, args.video_size,
+            args.video, args.video_episodes, args.video_size, args.video_stride,
         )  # fmt: skip
     except (checkpoint.CheckpointError, config_lib.ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -352,6 +352,15 @@ def test_the_video_shows_the_view_beside_the_cameras_or_falls_back(
     assert Image.open(tmp_path / "cams.gif").size == (2 * size + 4, size + 18)
 
 
+def test_a_video_stride_keeps_real_time_and_the_last_frame(tiny, tmp_path, monkeypatch):
+    _fake_rollout(monkeypatch, tiny, frames=6)  # steps 0..5
+    monkeypatch.setattr(viewer, "new_renderer", lambda *_: (_ for _ in ()).throw(RuntimeError()))
+    args = (tiny, None, None, evaluate.Condition(), 1, EPISODES, tmp_path / "s.gif", 16)
+    whole, strided = evaluate.video(*args), evaluate.video(*args, stride=2)
+    assert whole["frames"] == 6 and strided["frames"] == 4  # steps 0, 2, 4 and the last, 5
+    assert strided["duration_s"] == whole["duration_s"]  # each kept frame shown for 2 steps
+
+
 @pytest.mark.slow  # compiles the video rollout and the ray caster (~3-6 min on 2 CPU cores)
 def test_video_shows_each_episode_to_its_end(runs, tmp_path):
     from PIL import Image, ImageSequence

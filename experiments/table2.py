@@ -1,0 +1,349 @@
+"""Table 2 and Fig. 3 of the paper on this testbed: every method, seeds, one tuning sweep.
+
+Trains each method of Table 2 (`configs/<method>.yaml`) for every setting of the same small
+sweep and every seed, with one environment-step budget (`--env-steps`, Stage III; BC gets its
+demonstrations only), then writes `OUT/table2.md`, `OUT/table2.json` and `OUT/fig3.png`:
+
+- per method, its best setting (highest mean final held-out success over seeds), the mean over
+  seeds with a 95% t-interval, env steps and wall-clock to 90% held-out success, cumulative
+  takeover minutes, the final intervention rate, the failure modes, and the paper's number;
+- every run of the sweep, listed.
+
+Each run is one `python -m iil_jax.train` process whose run directory lives under
+`OUT/runs/<method>/<setting>/<seeds>/`. Re-running the same command resumes: a finished run
+(`final_eval.json` present) is kept, an interrupted one continues from its last checkpoint
+(`--resume`), and the report covers whatever has finished. Under `impl=jax` the seeds of a run
+are vmapped in one program (`--seeds`); under `impl=warp` each seed is its own process (MJX's
+Warp backend cannot be vmapped).
+
+    python experiments/table2.py --out experiments/table2 --impl warp --env-steps 500000
+    python experiments/table2.py --out experiments/table2 --report-only      # tables, figure
+    python experiments/table2.py --out /tmp/t2 --methods bc,qc_fql --seeds 0,1 \\
+        --set env.num_envs=4 agent.batch_size=32 ...                          # a small try
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+# the paper's Table 2 (held-out success, %)
+PAPER = {
+    "qc_fql": ("Ours (full)", 93.3),
+    "hil_serl": ("HIL-SERL", 73.3),
+    "qc_fql_no_interv": ("Ours without interventions", 36.7),
+    "bc": ("BC", 29.0),
+    "fql_h1": ("Flow 1-step TD", 0.0),
+}
+# the sweep every online method gets: the update-to-data ratio (updates per 20-step epoch of
+# all worlds); HIL-SERL also gets its own discount (gamma 0.97 in its reference code)
+SWEEP = {
+    "utd200": ("train.updates_per_epoch=200",),
+    "utd2000": ("train.updates_per_epoch=2000",),
+}
+EXTRA = {"hil_serl": {"utd2000_gamma0.97": ("train.updates_per_epoch=2000", "agent.discount=0.97")}}
+OFFLINE = {"demos": ()}  # BC: its demonstrations only, one setting
+TARGET = 0.9  # success for "steps to 90%"
+T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+
+
+def settings_of(method: str) -> dict[str, tuple[str, ...]]:
+    """The sweep's settings for `method`: name -> `--set` overrides."""
+    if method == "bc":
+        return dict(OFFLINE)
+    return {**SWEEP, **EXTRA.get(method, {})}
+
+
+def plan(methods, seeds, impl: str, only: set[str] | None = None) -> list[dict]:
+    """Every run of the table: method, setting, overrides, the seeds one process trains
+    (`only`: the settings kept, by name; BC's one setting is always kept)."""
+    groups = [tuple(seeds)] if impl == "jax" else [(s,) for s in seeds]
+    runs = []
+    for method in methods:
+        for setting, overrides in settings_of(method).items():
+            if only and method != "bc" and setting not in only:
+                continue
+            for group in groups:
+                name = f"seed{group[0]}" if len(group) == 1 else "seeds" + "_".join(map(str, group))
+                key = f"{method}/{setting}/{name}"
+                runs.append(dict(method=method, setting=setting, overrides=overrides, seeds=group,
+                                 key=key))  # fmt: skip
+    return runs
+
+
+def run_dirs(root: Path) -> list[Path]:
+    """The trainer's run directories under one run's root (normally one)."""
+    return sorted(p for p in root.glob("*/") if (p / "config.yaml").is_file())
+
+
+def status(root: Path) -> tuple[str, Path | None]:
+    """("done" | "partial" | "new", run directory) of one planned run."""
+    for d in run_dirs(root):
+        if (d / "final_eval.json").is_file():
+            return "done", d
+    for d in run_dirs(root):
+        if (d / "checkpoints").is_dir() and any((d / "checkpoints").iterdir()):
+            return "partial", d
+    return "new", None
+
+
+def command(run: dict, root: Path, args) -> list[str]:
+    """The `python -m iil_jax.train` command of one planned run (a fresh start)."""
+    sets = [f"env.impl={args.impl}", f"train.run_dir={root}"]
+    if run["method"] != "bc":
+        sets.append(f"train.online_steps={args.env_steps}")
+    if args.time_limit_min:
+        sets.append(f"train.time_limit_min={args.time_limit_min}")
+    sets += list(args.set) + list(run["overrides"])  # the sweep's own keys win
+    config = ROOT / "configs" / f"{run['method']}.yaml"
+    seeds = ",".join(map(str, run["seeds"]))
+    return [sys.executable, "-m", "iil_jax.train", "--config", str(config), "--seeds", seeds,
+            "--set", *sets]  # fmt: skip
+
+
+def train_all(runs: list[dict], out: Path, args) -> None:
+    """Runs what is missing, in order; an interrupted run resumes from its last checkpoint."""
+    todo = [r for r in runs if status(out / "runs" / r["key"])[0] != "done"]
+    done = len(runs) - len(todo)
+    print(f"table2: {done} of {len(runs)} runs done, {len(todo)} to go", flush=True)
+    for i, run in enumerate(todo[: args.max_runs or None]):
+        root = out / "runs" / run["key"]
+        state, run_dir = status(root)
+        if state == "partial":
+            cmd = [sys.executable, "-m", "iil_jax.train", "--resume", str(run_dir)]
+        else:
+            shutil.rmtree(root, ignore_errors=True)  # a start that never checkpointed
+            root.mkdir(parents=True)
+            cmd = command(run, root, args)
+        print(f"[{i + 1}/{len(todo)}] {run['key']} ({state}): {' '.join(cmd[1:])}", flush=True)
+        log = root / "train.log"
+        with log.open("a") as f:
+            rc = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
+        if rc != 0:
+            raise SystemExit(f"table2: {run['key']} exited with status {rc}; see {log}")
+
+
+# ---------------------------------------------------------------------------------- report
+def read_run(run_dir: Path) -> list[dict]:
+    """Per seed: final success, curves and the installer's totals, from one run directory."""
+    lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines() if x]
+    final = json.loads((run_dir / "final_eval.json").read_text())
+    out = []
+    for seed, ev in zip(final["seeds"], final["per_seed"], strict=True):
+        mine = [m for m in lines if m.get("seed") == seed]
+        evals = [(m["step"], m["eval/success_rate"], m["time/elapsed_s"])
+                 for m in mine if "eval/success_rate" in m]  # fmt: skip
+        online = [m for m in mine if m.get("stage") == "online"]
+        reached = [(s, t) for s, v, t in evals if v >= TARGET]
+        last = online[-3:]
+        out.append({
+            "seed": seed,
+            "success": ev["eval/success_rate"],
+            "episodes": ev["eval/episodes"],
+            "failures": {k[len("eval/failure/"):]: v for k, v in ev.items()
+                         if k.startswith("eval/failure/")},
+            "env_steps": max((m["step"] for m in mine), default=0),
+            "wall_min": max((m.get("time/elapsed_s", 0.0) for m in mine), default=0.0) / 60,
+            "steps_to_target": reached[0][0] if reached else None,
+            "min_to_target": reached[0][1] / 60 if reached else None,
+            "takeover_min": online[-1].get("installer/cumulative_takeover_min") if online else None,
+            "final_intervention_rate": (
+                float(np.mean([m["installer/intervention_rate"] for m in last])) if last else None
+            ),
+            "curve_success": [(s, v) for s, v, _ in evals],
+            "curve_intervention": [(m["step"], m["installer/intervention_rate"]) for m in online],
+        })  # fmt: skip
+    return out
+
+
+def interval(values: list[float]) -> tuple[float, float, float]:
+    """Mean and 95% t-interval over seeds (the interval is the mean alone for one seed)."""
+    v = np.asarray(values, float)
+    mean = float(v.mean())
+    if len(v) < 2:
+        return mean, mean, mean
+    half = T975.get(len(v) - 1, 1.96) * float(v.std(ddof=1)) / math.sqrt(len(v))
+    return mean, max(0.0, mean - half), min(1.0, mean + half)
+
+
+def summarise(runs: list[dict], out: Path) -> dict:
+    """{method: {setting: {seeds: [...], ...}}} over every finished run."""
+    table: dict = {}
+    for run in runs:
+        state, run_dir = status(out / "runs" / run["key"])
+        if state != "done":
+            continue
+        cell = table.setdefault(run["method"], {}).setdefault(
+            run["setting"], {"overrides": list(run["overrides"]), "seeds": []}
+        )
+        rel = str(run_dir.relative_to(out))
+        cell["seeds"] += [{**s, "run": rel} for s in read_run(run_dir)]
+    for settings in table.values():
+        for cell in settings.values():
+            cell["success"] = interval([s["success"] for s in cell["seeds"]])
+    return table
+
+
+def _fmt(x, spec="{:.1f}", none="-"):
+    return none if x is None or (isinstance(x, float) and math.isnan(x)) else spec.format(x)
+
+
+def _mean(values):
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else None
+
+
+def write_report(table: dict, out: Path, args) -> str:
+    """table2.md (best setting per method, then every run), table2.json; returns the markdown."""
+    lines = [
+        "# Table 2 on this testbed",
+        "",
+        f"Command: `python experiments/table2.py {' '.join(args.argv)}`; "
+        f"impl={args.impl}, Stage III budget {args.env_steps:,} env steps per run "
+        "(BC: demonstrations only). Success is held-out, final evaluation; mean over seeds "
+        "with a 95% t-interval. Steps and minutes to 90%: the first evaluation at or above 90%, "
+        "mean over the seeds that reached it (n/N). Takeover minutes are simulated time summed "
+        "over all worlds; the intervention rate is the share of steps the installer drove, "
+        "mean of the last 3 epochs.",
+        "",
+        "| method | best setting | seeds | success (95% CI) | paper | env steps to 90% | "
+        "min to 90% | takeover min | final interv. rate | failures (all seeds) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    best = {}
+    for method in [m for m in PAPER if m in table]:
+        setting, cell = max(table[method].items(), key=lambda kv: kv[1]["success"][0])
+        best[method] = setting
+        seeds = cell["seeds"]
+        mean, lo, hi = cell["success"]
+        hit = [s for s in seeds if s["steps_to_target"] is not None]
+        fails: dict[str, int] = {}
+        for s in seeds:
+            for k, v in s["failures"].items():
+                fails[k] = fails.get(k, 0) + int(v)
+        ranked = sorted(fails.items(), key=lambda kv: -kv[1])
+        fail_text = ", ".join(f"{k} {v}" for k, v in ranked if v)
+        steps = _fmt(_mean([s["steps_to_target"] for s in hit]), "{:,.0f}")
+        lines.append(
+            f"| {PAPER[method][0]} (`{method}`) | {setting} | {len(seeds)} | "
+            f"{100 * mean:.1f}% ({100 * lo:.1f}-{100 * hi:.1f}) | {PAPER[method][1]:.1f}% | "
+            f"{steps} ({len(hit)}/{len(seeds)}) | "
+            f"{_fmt(_mean([s['min_to_target'] for s in hit]))} | "
+            f"{_fmt(_mean([s['takeover_min'] for s in seeds]))} | "
+            f"{_fmt(_mean([s['final_intervention_rate'] for s in seeds]), '{:.1%}')} | "
+            f"{fail_text or 'none'} |"
+        )  # fmt: skip
+    lines += [
+        "",
+        "## Every run",
+        "",
+        "| method | setting | overrides | seed | success | env steps | wall min | run |",
+        "|---|---|---|---:|---:|---:|---:|---|",
+    ]
+    for method, settings in table.items():
+        for setting, cell in settings.items():
+            for s in cell["seeds"]:
+                sets = " ".join(cell["overrides"]) or "-"
+                lines.append(
+                    f"| {method} | {setting} | {sets} | {s['seed']} | {100 * s['success']:.1f}% | "
+                    f"{s['env_steps']:,} | {s['wall_min']:.1f} | {s['run']} |"
+                )
+    text = "\n".join(lines) + "\n"
+    (out / "table2.md").write_text(text)
+    (out / "table2.json").write_text(json.dumps({"best": best, "table": table}, indent=1) + "\n")
+    return text
+
+
+def plot(table: dict, out: Path) -> Path:
+    """fig3.png: held-out success and intervention rate against env steps, mean and band
+    (min to max over seeds) of each method's best setting."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_s, ax_i) = plt.subplots(1, 2, figsize=(11, 4))
+    for method in [m for m in PAPER if m in table]:
+        setting, cell = max(table[method].items(), key=lambda kv: kv[1]["success"][0])
+        label = f"{PAPER[method][0]} ({setting})"
+        for ax, key in ((ax_s, "curve_success"), (ax_i, "curve_intervention")):
+            curves = [np.asarray(s[key], float) for s in cell["seeds"] if len(s[key])]
+            if not curves:
+                continue
+            grid = np.unique(np.concatenate([c[:, 0] for c in curves]))
+            ys = np.stack([np.interp(grid, c[:, 0], c[:, 1]) for c in curves])
+            (line,) = ax.plot(grid, ys.mean(0), label=label)
+            ax.fill_between(grid, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.2)
+    ax_s.set(xlabel="env steps (Stage III)", ylabel="held-out success", ylim=(-0.02, 1.02))
+    ax_i.set(xlabel="env steps (Stage III)", ylabel="intervention rate (share of steps)")
+    ax_s.legend(fontsize=8)
+    for ax in (ax_s, ax_i):
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = out / "fig3.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def parse(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--out", required=True, help="directory of the runs and the report")
+    p.add_argument("--methods", default=",".join(PAPER))
+    p.add_argument("--seeds", default="0,1,2,3,4")
+    p.add_argument("--impl", default="jax", choices=("jax", "warp"))
+    p.add_argument("--env-steps", type=int, default=500_000, help="Stage III budget per run")
+    p.add_argument("--time-limit-min", type=float, default=0.0, help="per run (0: none)")
+    p.add_argument(
+        "--set", nargs="*", default=[], metavar="KEY=VALUE", help="for every run (the sweep's "
+        "own keys are set after these)"
+    )  # fmt: skip
+    p.add_argument("--settings", default="", help="only these settings of the sweep (names)")
+    p.add_argument("--max-runs", type=int, default=0, help="train at most this many, then report")
+    p.add_argument("--report-only", action="store_true", help="train nothing")
+    args = p.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
+    unknown = set(args.methods.split(",")) - set(PAPER)
+    if unknown:
+        p.error(f"--methods: unknown {', '.join(sorted(unknown))}; known: {', '.join(PAPER)}")
+    try:
+        args.seed_list = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        p.error(f"--seeds {args.seeds!r}: expected e.g. 0,1,2")
+    if not args.seed_list or len(set(args.seed_list)) != len(args.seed_list):
+        p.error(f"--seeds {args.seeds!r}: need distinct seeds")
+    names = set(SWEEP) | {k for extra in EXTRA.values() for k in extra}
+    unknown = set(args.settings.split(",")) - names - {""}
+    if unknown:
+        p.error(f"--settings: unknown {', '.join(sorted(unknown))}; known: {', '.join(names)}")
+    if args.env_steps < 1:
+        p.error(f"--env-steps must be >= 1, got {args.env_steps}")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    out = Path(args.out).absolute()
+    only = set(args.settings.split(",")) - {""}
+    runs = plan(args.methods.split(","), args.seed_list, args.impl, only)
+    if not args.report_only:
+        train_all(runs, out, args)
+    table = summarise(runs, out)
+    if not table:
+        print("table2: no finished run yet")
+        return 0
+    print(write_report(table, out, args))
+    print(f"wrote {out / 'table2.md'}, {out / 'table2.json'}, {plot(table, out)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
