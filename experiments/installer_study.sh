@@ -11,8 +11,8 @@
 # Usage: bash experiments/installer_study.sh OUT_DIR [TRAIN_MIN] [extra --set overrides...]
 # Environment: STUDY_PILOTS (step 1's pilots; empty skips step 1), STUDY_ALSO (configs trained
 # beside step 2 with the same time limit and overrides, e.g. "hil_serl qc_fql_no_interv": their
-# curves and final evaluations land in OUT_DIR/<config>/), STUDY_JUDGE_BC=0 (step 3 judges the
-# final agent alone).
+# curves and final evaluations land in OUT_DIR/<config>/), STUDY_JUDGE (step 3's agents: both
+# (after BC and final, the default), final, or none).
 set -euo pipefail
 out=${1:?usage: installer_study.sh OUT_DIR [TRAIN_MIN] [KEY=VALUE ...]}
 train_min=${2:-12}
@@ -59,9 +59,10 @@ collect "$out/runs" "$out"
 for other in ${STUDY_ALSO:-}; do collect "$out/$other/runs" "$out/$other" || true; done
 python -m iil_jax.export "$run" --out "$out/policy" > "$out/export.log" 2>&1 || true
 # the agent after behaviour cloning (checkpoint 0) and at the end of training as pilots
+judge=${STUDY_JUDGE:-both}
 judged="run:$run"
-[[ "${STUDY_JUDGE_BC:-1}" == 1 ]] && judged="run:${run}checkpoints/0,$judged"
-python experiments/eval_predicates.py --impl warp --episodes 1024 --steps 600 \
+[[ "$judge" == both ]] && judged="run:${run}checkpoints/0,$judged"
+[[ "$judge" == none ]] || python experiments/eval_predicates.py --impl warp --episodes 1024 --steps 600 \
   --pilots "$judged" --settings before,default --sharing \
   --sharing-steps 600 --sharing-settings default \
   --out "$out/eval_predicates_agent.json" > "$out/eval_predicates_agent.log" 2>&1 || true

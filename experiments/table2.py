@@ -19,7 +19,7 @@ Warp backend cannot be vmapped).
     python experiments/table2.py --out experiments/table2 --impl warp --env-steps 500000
     python experiments/table2.py --out experiments/table2 --report-only      # tables, figure
     python experiments/table2.py --out /tmp/t2 --methods bc,qc_fql --seeds 0,1 \\
-        --set env.num_envs=4 agent.batch_size=32 ...                          # a small try
+        --set env.num_envs=4 qc_fql:agent.batch_size=32 ...                   # a small try
 """
 
 from __future__ import annotations
@@ -102,7 +102,11 @@ def command(run: dict, root: Path, args) -> list[str]:
         sets.append(f"train.online_steps={args.env_steps}")
     if args.time_limit_min:
         sets.append(f"train.time_limit_min={args.time_limit_min}")
-    sets += list(args.set) + list(run["overrides"])  # the sweep's own keys win
+    for item in args.set:  # KEY=VALUE for every run, or METHOD:KEY=VALUE for one method's
+        method, _, rest = item.partition(":") if ":" in item.split("=")[0] else ("", "", item)
+        if method in ("", run["method"]):
+            sets.append(rest)
+    sets += list(run["overrides"])  # the sweep's own keys win
     config = ROOT / "configs" / f"{run['method']}.yaml"
     seeds = ",".join(map(str, run["seeds"]))
     return [sys.executable, "-m", "iil_jax.train", "--config", str(config), "--seeds", seeds,
@@ -303,8 +307,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--env-steps", type=int, default=500_000, help="Stage III budget per run")
     p.add_argument("--time-limit-min", type=float, default=0.0, help="per run (0: none)")
     p.add_argument(
-        "--set", nargs="*", default=[], metavar="KEY=VALUE", help="for every run (the sweep's "
-        "own keys are set after these)"
+        "--set", nargs="*", default=[], metavar="[METHOD:]KEY=VALUE", help="for every run, or "
+        "for one method's runs (the sweep's own keys are set after these)"
     )  # fmt: skip
     p.add_argument("--settings", default="", help="only these settings of the sweep (names)")
     p.add_argument("--max-runs", type=int, default=0, help="train at most this many, then report")

@@ -1,0 +1,97 @@
+"""The Table 2 driver (`experiments/table2.py`): its plan, and resuming where it stopped."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+_FILE = Path(__file__).resolve().parents[1] / "experiments" / "table2.py"
+_spec = importlib.util.spec_from_file_location("table2", _FILE)
+table2 = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(table2)
+
+TINY = [
+    "train.num_demos=2",
+    "train.bc_steps=30",
+    "train.warmup_steps=14",
+    "train.steps_per_epoch=10",
+    "train.buffer_capacity=400",
+    "train.eval_episodes=2",
+    "train.eval_every=1",
+    "env.num_envs=2",
+    "env.horizon=40",
+    "qc_fql:agent.actor_hidden_dims=[32,32]",  # the agents' configs differ: one method's keys
+    "qc_fql:agent.critic_hidden_dims=[32,32]",
+    "qc_fql:agent.batch_size=16",
+    "bc:agent.policy.actor_hidden_dims=[32,32]",
+    "bc:agent.policy.batch_size=16",
+]
+
+
+def test_every_method_gets_the_same_sweep_and_bc_its_demonstrations_only():
+    runs = table2.plan(list(table2.PAPER), [0, 1], "warp")
+    by = {}
+    for r in runs:
+        by.setdefault(r["method"], set()).add(r["setting"])
+        assert len(r["seeds"]) == 1  # warp: one process per seed
+    for method in ("qc_fql", "qc_fql_no_interv", "fql_h1"):
+        assert by[method] == set(table2.SWEEP)
+    assert by["hil_serl"] == set(table2.SWEEP) | set(table2.EXTRA["hil_serl"])
+    assert by["bc"] == {"demos"}
+    assert len({r["key"] for r in runs}) == len(runs)
+    # impl=jax vmaps the seeds of a run in one process; --settings keeps BC's one setting
+    folded = table2.plan(["bc", "qc_fql"], [0, 1], "jax", {"utd200"})
+    assert [(r["setting"], r["seeds"]) for r in folded] == [("demos", (0, 1)), ("utd200", (0, 1))]
+
+
+def test_a_run_gets_the_shared_its_methods_and_its_settings_overrides_in_that_order(tmp_path):
+    args = table2.parse(["--out", "x", "--set", "env.num_envs=8", "bc:agent.policy.horizon=5",
+                         "qc_fql:train.updates_per_epoch=7", "--env-steps", "40"])  # fmt: skip
+    bc, ours = table2.plan(["bc", "qc_fql"], [0], "jax", {"utd2000"})
+    sets = lambda run: table2.command(run, tmp_path, args)[8:]  # what follows --set
+    assert "agent.policy.horizon=5" in sets(bc) and "train.online_steps=40" not in sets(bc)
+    assert "train.updates_per_epoch=7" not in sets(bc)
+    theirs = sets(ours)
+    assert "env.num_envs=8" in theirs and "train.online_steps=40" in theirs
+    assert theirs[-1] == "train.updates_per_epoch=2000"  # the sweep's key wins over --set
+    assert theirs.index("train.updates_per_epoch=7") < len(theirs) - 1
+
+
+def test_bad_arguments_are_refused_naming_the_flag(capsys):
+    for argv, flag in (
+        (["--methods", "ppo"], "--methods"),
+        (["--seeds", "0,0"], "--seeds"),
+        (["--settings", "utd9"], "--settings"),
+        (["--env-steps", "0"], "--env-steps"),
+    ):
+        with pytest.raises(SystemExit):
+            table2.parse(["--out", "x", *argv])
+        assert flag in capsys.readouterr().err
+
+
+@pytest.mark.slow  # three tiny training processes (~10 min on 2 CPU cores, compilation)
+def test_the_table_resumes_where_it_stopped(tmp_path):
+    base = ["--out", str(tmp_path), "--methods", "bc,qc_fql", "--seeds", "0", "--settings",
+            "utd200", "--env-steps", "20", "--set", *TINY]  # fmt: skip
+    assert table2.main([*base, "--max-runs", "1"]) == 0  # stopped after BC
+    bc = table2.status(tmp_path / "runs" / "bc/demos/seed0")
+    assert bc[0] == "done"
+    assert table2.status(tmp_path / "runs" / "qc_fql/utd200/seed0")[0] == "new"
+    stamp = (bc[1] / "final_eval.json").stat().st_mtime_ns
+    assert table2.main(base) == 0  # trains what is missing, keeps what is done
+    assert (bc[1] / "final_eval.json").stat().st_mtime_ns == stamp
+    state, run = table2.status(tmp_path / "runs" / "qc_fql/utd200/seed0")
+    assert state == "done"
+    # interrupted after its last checkpoint: continued from it, not restarted
+    (run / "final_eval.json").unlink()
+    assert table2.status(tmp_path / "runs" / "qc_fql/utd200/seed0") == ("partial", run)
+    assert table2.main(base) == 0
+    assert table2.status(tmp_path / "runs" / "qc_fql/utd200/seed0") == ("done", run)
+    report = json.loads((tmp_path / "table2.json").read_text())
+    assert set(report["table"]) == {"bc", "qc_fql"}
+    assert (tmp_path / "fig3.png").stat().st_size > 0
+    text = (tmp_path / "table2.md").read_text()
+    assert "Ours (full)" in text and "BC" in text and "93.3%" in text
