@@ -44,12 +44,21 @@ PAPER = {
     "fql_h1": ("Flow 1-step TD", 0.0),
 }
 # the sweep every online method gets: the update-to-data ratio (updates per 20-step epoch of
-# all worlds); HIL-SERL also gets its own discount (gamma 0.97 in its reference code)
+# all worlds); HIL-SERL also gets its reference code's own setting (gamma 0.97, two critic
+# steps per actor step)
 SWEEP = {
     "utd200": ("train.updates_per_epoch=200",),
     "utd2000": ("train.updates_per_epoch=2000",),
 }
-EXTRA = {"hil_serl": {"utd2000_gamma0.97": ("train.updates_per_epoch=2000", "agent.discount=0.97")}}
+EXTRA = {
+    "hil_serl": {
+        "utd2000_g0.97_cta2": (
+            "train.updates_per_epoch=2000",
+            "agent.discount=0.97",
+            "agent.critic_actor_ratio=2",
+        )
+    }
+}
 OFFLINE = {"demos": ()}  # BC: its demonstrations only, one setting
 TARGET = 0.9  # success for "steps to 90%"
 T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}

@@ -32,6 +32,7 @@ def test_config_validation_names_the_field():
     for field, value in [
         ("hidden_dims", ()), ("critic_agg", "max"), ("discount", 0.0), ("tau", 2.0),
         ("init_temperature", 0.0), ("num_critics", 0), ("activation", "nope"),
+        ("critic_actor_ratio", 0),
     ]:  # fmt: skip
         with pytest.raises(ValueError, match=field):
             tiny_config(**{field: value}).validate()
@@ -140,6 +141,27 @@ def test_updates_learn_and_trace_once(buffer_and_history):
     np.testing.assert_allclose(
         greedy, agent.sample_actions(batch["observations"], jax.random.key(4), deterministic=True)
     )
+
+
+def test_the_actor_steps_once_per_critic_actor_ratio_critic_steps(buffer_and_history):
+    """HIL-SERL's ratio 2: the critic steps every update, actor and temperature every second
+    one (after a critic-only step), exactly as a critic-only update followed by a full one."""
+    buffer, _ = buffer_and_history
+    batch = sample(buffer, jax.random.key(0), 16, 1)
+    two = SACAgent.create(jax.random.key(1), batch["observations"], ACT_DIM,
+                          tiny_config(critic_actor_ratio=2))  # fmt: skip
+    one = two.replace(config=tiny_config())
+    step = jax.jit(lambda agent, critic_only=False: agent.update(batch, critic_only),
+                   static_argnums=1)  # fmt: skip
+    first = step(two)[0]
+    chex.assert_trees_all_equal((first.params["actor"], first.params["temperature"]),
+                                (two.params["actor"], two.params["temperature"]))  # fmt: skip
+    chex.assert_trees_all_equal(first.opt_state["actor"], two.opt_state["actor"])
+    assert not _is_zero(jax.tree.map(jnp.subtract, first.params["critic"], two.params["critic"]))
+    second = step(first)[0]
+    expected = step(step(one, True)[0])[0]  # critic-only, then a joint step
+    chex.assert_trees_all_close(second.params, expected.params, rtol=1e-5, atol=1e-6)
+    assert not _is_zero(jax.tree.map(jnp.subtract, second.params["actor"], two.params["actor"]))
 
 
 def test_rejects_chunked_batches(buffer_and_history):

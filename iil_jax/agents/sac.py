@@ -56,6 +56,8 @@ class SACConfig:
     batch_size: int = 256  # consumed by the trainer's sampler, not by the agent
     discount: float = 0.99  # gamma, the one discount used everywhere
     tau: float = 0.005  # Polyak rate of the target critic
+    critic_actor_ratio: int = 1  # critic steps per actor and temperature step (HIL-SERL: 2);
+    # the actor steps on every `critic_actor_ratio`-th update, after the critic-only ones
     init_temperature: float = 1e-2  # initial entropy temperature (HIL-SERL)
     target_entropy: float | None = None  # None -> -act_dim / 2 (HIL-SERL)
     backup_entropy: bool = False  # subtract alpha * log pi in the TD target (HIL-SERL: off)
@@ -82,6 +84,8 @@ class SACConfig:
             raise ValueError(f"discount must be in (0, 1], got {self.discount}")
         if not 0.0 < self.tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        if self.critic_actor_ratio < 1:
+            raise ValueError(f"critic_actor_ratio must be >= 1, got {self.critic_actor_ratio}")
         check_positive("init_temperature", self.init_temperature)
         if self.log_std_min >= self.log_std_max:
             raise ValueError("log_std_min must be < log_std_max")
@@ -271,11 +275,11 @@ class SACAgent(struct.PyTreeNode):
     def update(
         self, batch: Batch, critic_only: bool = False
     ) -> tuple[SACAgent, dict[str, jax.Array]]:
-        """One joint gradient step on critic, actor and temperature; Polyak the target critic.
+        """One gradient step on the critic, and on actor and temperature on every
+        ``critic_actor_ratio``-th call (HIL-SERL's critic-to-actor ratio); Polyak the target.
 
-        Pure and scannable. (HIL-SERL's several critic steps per actor step are a trainer-side
-        choice: call ``update`` on more batches.) ``critic_only`` (static) steps the critic
-        alone, actor and temperature frozen (a critic warm-up).
+        Pure and scannable. ``critic_only`` (static) steps the critic alone, actor and
+        temperature frozen (a critic warm-up).
         """
         rng, key_aug, key_loss = jax.random.split(self.rng, 3)
         batch = augment_batch(key_aug, batch, self.config.encoder, self.config.augment_pad)
@@ -286,9 +290,18 @@ class SACAgent(struct.PyTreeNode):
 
         grads, info = jax.grad(total_loss, has_aux=True)(self.params)
         params, opt_state = dict(self.params), dict(self.opt_state)
+        ratio = self.config.critic_actor_ratio
+        actor_turn = (self.step % ratio) == ratio - 1  # traced: True on every step for ratio 1
         for name in ("critic",) if critic_only else ("critic", "actor", "temperature"):
-            updates, opt_state[name] = self.tx.update(grads[name], opt_state[name], params[name])
-            params[name] = optax.apply_updates(params[name], updates)
+            updates, stepped = self.tx.update(grads[name], opt_state[name], params[name])
+            new = optax.apply_updates(params[name], updates)
+            if name != "critic" and ratio > 1:  # keep the old actor and its optimiser state
+                new, stepped = jax.tree.map(
+                    lambda a, b: jnp.where(actor_turn, a, b),
+                    (new, stepped),
+                    (params[name], opt_state[name]),
+                )
+            params[name], opt_state[name] = new, stepped
         info["critic/grad_norm"] = optax.tree.norm(grads["critic"])
         info["actor/grad_norm"] = optax.tree.norm(grads["actor"])
         target = polyak(self.target_critic, params["critic"], self.config.tau)
