@@ -72,7 +72,7 @@ def test_bad_arguments_are_refused_naming_the_flag(capsys):
         assert flag in capsys.readouterr().err
 
 
-@pytest.mark.slow  # four tiny training processes (18 min on 2 shared CPU cores, compilation)
+@pytest.mark.slow  # three tiny training processes (18 min on 2 shared CPU cores, compilation)
 def test_the_table_resumes_where_it_stopped(tmp_path):
     base = ["--out", str(tmp_path), "--methods", "bc,qc_fql", "--seeds", "0", "--settings",
             "utd200", "--env-steps", "20", "--set", *TINY]  # fmt: skip
