@@ -46,16 +46,15 @@ def make_run(sharing: ControlSharing, num_steps: int):
     is_random = group < 2
     enabled = (group % 2) == 1
     cfg, geom = sharing.cfg, sharing.geom
-    env_mode = sharing.installer.env.cfg.batch_mode
 
     def policy_expert(ss, keys, mem):
-        cues = P.observe_batch(sharing.installer.env, ss.env, env_mode)
+        cues = P.observe(ss.env)
         return jax.vmap(lambda c, k, m: E.expert_policy(cfg, geom, c, k, m))(cues, keys, mem)
 
     def run(key):
         key_reset, key_pol, key_loop = jax.random.split(key, 3)
         ss = sharing.reset(key_reset, enabled)
-        cues = P.observe_batch(sharing.installer.env, ss.env, env_mode)
+        cues = P.observe(ss.env)
         pol_mem = jax.vmap(lambda c, k: E.init_memory(cfg, geom, c, k))(
             cues, jax.random.split(key_pol, n)
         )
@@ -70,7 +69,7 @@ def make_run(sharing: ControlSharing, num_steps: int):
             # expert-policy simply re-reads the state next step (its phase logic is state-based)
             action = jnp.where(is_random[:, None], rand, exp_action)
             ss, out = sharing.step(ss, action)
-            new_cues = P.observe_batch(sharing.installer.env, ss.env, env_mode)
+            new_cues = P.observe(ss.env)
             fresh = jax.vmap(lambda c, k: E.init_memory(cfg, geom, c, k))(new_cues, k_init)
             pol_mem = tree_where(out["done"], fresh, new_mem)
             m = out["metrics"]

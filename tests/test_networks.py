@@ -87,6 +87,7 @@ def test_pixel_encoder_shares_backbone_across_cameras():
     assert not np.allclose(features, apply({"params": {"pixels": params}}, swapped))
 
 
+@pytest.mark.slow  # ~40 s on 2 CPU cores (bf16 convolutions are slow there)
 def test_bfloat16_backbone_keeps_float32_params_and_tracks_float32():
     """Mixed precision: the same float32 parameters, computed in bf16, give nearly the same
     features (bf16 keeps 8 mantissa bits) and float32 gradients."""

@@ -103,7 +103,7 @@ def test_privileged_vector_decodes_to_the_true_task_state(env, jit_env):
     init = InitialCondition.make(pos_offset=(0.001, -0.002, 0.003), rot_offset_deg=(1, -2, 3))
     state = step(reset(jax.random.key(0), init), jnp.array([0.2, 0, 0, 0, 0, 0, 1.0]))
     assert "privileged" not in state.obs and state.info["privileged"].shape == (PRIVILEGED_DIM,)
-    c = P.observe(env, state)
+    c = P.observe(state)
     chex.assert_trees_all_equal(c, P.cues_from_privileged(state.info["privileged"]))
     pa = env.info.panel_qpos_adr
     np.testing.assert_allclose(
@@ -125,8 +125,8 @@ def test_privileged_vector_decodes_to_the_true_task_state(env, jit_env):
     # a batch (leading axis) decodes world by world
     start = reset(jax.random.key(0), init)
     both = jnp.stack([start.info["privileged"], state.info["privileged"]])
-    batch = P.observe_batch(env, state.replace(info={**state.info, "privileged": both}))
-    want = jax.tree.map(lambda *x: jnp.stack(x), P.observe(env, start), c)
+    batch = P.observe(state.replace(info={**state.info, "privileged": both}))
+    want = jax.tree.map(lambda *x: jnp.stack(x), P.observe(start), c)
     chex.assert_trees_all_equal(batch, want)
 
 

@@ -415,6 +415,7 @@ def test_a_culled_geom_in_view_falls_back_to_the_full_scene(culled_pair):
             assert not np.array_equal(fast_only, np.asarray(ref["side"][1]))
 
 
+@pytest.mark.slow  # ~2 min on 2 CPU cores (compiles the vmapped pixel env)
 def test_vmapped_batch_env_renders_once_per_batch_like_map(pixel_env):
     """BatchEnv under vmap renders the whole batch after the worlds reset (no per-world images)
     and gets the same observation as the per-world path (lax.map); the step's structure is the
@@ -439,6 +440,7 @@ def test_vmapped_batch_env_renders_once_per_batch_like_map(pixel_env):
     _check_obs(vmapped.env, nxt.info["terminal_obs"])
 
 
+@pytest.mark.slow  # ~1 min on 2 CPU cores
 def test_terminal_frames_use_spare_slots_then_a_full_pass():
     """The finished worlds' last frames: none finished, up to `spare_renders` (spare slots), or
     more (a pass over the batch) all give the stepped qpos's images where done (a batch of

@@ -90,6 +90,7 @@ def test_bad_seeds_and_resumes_are_rejected(tmp_path, capsys):
     assert "no checkpoints found" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # ~2.5 min of tracing on 2 CPU cores; the vmapped-seeds run below covers it too
 def test_a_seed_sweep_traces_every_phase_with_the_arguments_run_passes():
     """The vmapped phases of `--seeds` (traced, not compiled: the slow test below runs them)."""
     cfg = _tiny_config(None)

@@ -66,7 +66,7 @@ class Installer:
         return cls(env=env, cfg=cfg, geom=Geometry.from_env(env))
 
     def observe(self, state: State) -> Cues:
-        return P.observe(self.env, state)
+        return P.observe(state)
 
 
 @struct.dataclass

@@ -58,15 +58,14 @@ def expert_pilot(installer: E.Installer, action_noise: float = 0.0) -> Pilot:
     action_noise > 0 adds N(0, action_noise^2) to the motion part of every action (a stand-in
     for an imperfect learned policy where no trained one is at hand)."""
     cfg, geom = installer.cfg, installer.geom
-    mode = installer.env.cfg.batch_mode
 
     def init(key, state):
-        cues = P.observe_batch(installer.env, state, mode)
+        cues = P.observe(state)
         keys = jax.random.split(key, cues.suction.shape[0])
         return jax.vmap(lambda c, k: E.init_memory(cfg, geom, c, k))(cues, keys)
 
     def act(mem, state, key):
-        cues = P.observe_batch(installer.env, state, mode)
+        cues = P.observe(state)
         key_act, key_noise = jax.random.split(key)
         keys = jax.random.split(key_act, cues.suction.shape[0])
         action, mem = jax.vmap(lambda c, k, m: E.expert_policy(cfg, geom, c, k, m))(cues, keys, mem)
@@ -127,7 +126,6 @@ def unaided_rollout(
     hazard (T, B), live (T, B), seated (B), steps (B) of the first episode, and per step
     `hazard_kind` {name: (T, B)} and `max_contact_force` (T, B)."""
     cfg = installer.cfg
-    mode = installer.env.cfg.batch_mode
     key_pilot, key_loop = jax.random.split(key)
     carry = pilot.init(key_pilot, state)
     n = state.reward.shape[0]
@@ -135,7 +133,7 @@ def unaided_rollout(
     def body(loop, key):
         state, carry, live, seated = loop
         key_act, key_restart = jax.random.split(key)
-        cues = P.observe_batch(installer.env, state, mode)
+        cues = P.observe(state)
         action, carry = pilot.act(carry, state, key_act)
         nxt = batch_env.step(state, action)
         hazard = P.hazards(cfg, nxt.metrics, state.info["attached"])

@@ -3,7 +3,7 @@
 Everything here is a pure function of small arrays, so it vmaps over worlds and is cheap to test
 on hand-made states. The flow per control step is
 
-    cues = observe(env, state)                       # (from state.info['privileged'])
+    cues = observe(state)                            # (from state.info['privileged'])
     fired = evaluate(cfg, geom, cues, memory)        # dict of bool predicates
     memory = update_memory(cfg, geom, memory, cues)  # after the step: carried history
 
@@ -306,17 +306,10 @@ def privileged_vector(state: State) -> jax.Array:
     return state.info["privileged"]
 
 
-def observe(env: WindowInsertionEnv, state: State) -> Cues:
-    """Cues of one world, from the privileged vector the env keeps in `state.info` (any obs
-    mode, any MJX impl)."""
-    del env  # the cues are the state's own; kept for callers that pass the env
-    return cues_from_privileged(privileged_vector(state))
-
-
-def observe_batch(env: WindowInsertionEnv, state: State, batch_mode: str = "auto") -> Cues:
-    """Cues of a batch of worlds (leaves (B, ...)): a slice of the batched privileged vectors,
-    so it needs no per-world physics and works under Warp's shared buffers too."""
-    del env, batch_mode
+def observe(state: State) -> Cues:
+    """Cues of one world or of a batch (leaves ``(B, ...)``), from the privileged vector the env
+    keeps in `state.info`: any obs mode, any MJX impl, no per-world physics (so it works under
+    Warp's shared buffers too)."""
     return cues_from_privileged(privileged_vector(state))
 
 

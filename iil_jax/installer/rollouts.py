@@ -65,7 +65,7 @@ class ExpertCarry:
 
 
 def _init_memories(installer: Installer, state: State, keys: jax.Array) -> ExpertMemory:
-    cues = P.observe_batch(installer.env, state, installer.env.cfg.batch_mode)
+    cues = P.observe(state)
     return jax.vmap(lambda c, k: init_memory(installer.cfg, installer.geom, c, k))(cues, keys)
 
 
@@ -90,7 +90,7 @@ def expert_step(
     (B,) bool, pivot_dir (B,)."""
     cfg, geom = installer.cfg, installer.geom
     keys, key_act, key_init = split_keys(carry.keys, 3)
-    cues = P.observe_batch(installer.env, carry.state, installer.env.cfg.batch_mode)
+    cues = P.observe(carry.state)
     act = lambda c, k, m: expert_policy(cfg, geom, c, k, m)
     action, memory = jax.vmap(act)(cues, key_act, carry.memory)
     nxt = batch_env.step(carry.state, action)

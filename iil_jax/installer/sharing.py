@@ -92,12 +92,8 @@ class ControlSharing:
         self.cfg = installer.cfg
         self.geom = installer.geom
         self.num_envs = batch_env.num_envs
-        self._mode = installer.env.cfg.batch_mode
 
     # ------------------------------------------------------------------ helpers (batched)
-    def _observe(self, state: State) -> P.Cues:
-        return P.observe_batch(self.installer.env, state, self._mode)
-
     def _fired(self, cues: P.Cues, watch: P.WatchMemory) -> dict[str, jax.Array]:
         return jax.vmap(lambda c, w: P.evaluate(self.cfg, self.geom, c, w))(cues, watch)
 
@@ -151,7 +147,7 @@ class ControlSharing:
         n = self.num_envs
         enabled = jnp.ones((n,), bool) if enabled is None else jnp.asarray(enabled, bool)
         state = self.batch_env.reset(key_env)
-        cues = self._observe(state)
+        cues = P.observe(state)
         watch = jax.vmap(lambda c: P.init_memory(self.cfg, self.geom, c))(cues)
         expert_mem = jax.vmap(lambda c, k: E.init_memory(self.cfg, self.geom, c, k))(
             cues, jax.random.split(key_mem, n)
@@ -187,7 +183,7 @@ class ControlSharing:
         intervened, next_obs), "agent_must_replan": (B,), "metrics": {installer/...: (B,)}}."""
         cfg, geom = self.cfg, self.geom
         keys, key_act, key_init, key_decide = split_keys(ss.keys, 4)
-        cues = self._observe(ss.env)
+        cues = P.observe(ss.env)
         fired_now = self._fired(cues, ss.watch)
 
         # the installer acts on the same observation; its memory advances only while it drives
@@ -204,7 +200,7 @@ class ControlSharing:
         hazard_count = sum(h.astype(jnp.int32) for h in hazard.values())
 
         # history: record the step's observation; restart it where the world was reset
-        new_cues = self._observe(nxt)
+        new_cues = P.observe(nxt)
         upd = jax.vmap(lambda w, c: P.update_memory(cfg, geom, w, c))(ss.watch, new_cues)
         fresh = jax.vmap(lambda c: P.init_memory(cfg, geom, c))(new_cues)
         watch = tree_where(ended, fresh, upd)
