@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 from flax import struct
 from mujoco import mjx
@@ -101,8 +102,6 @@ def test_partial_and_corrupt_checkpoints_fail_clearly(tmp_path):
 
 def test_other_format_versions_are_refused(tmp_path):
     mngr = ckpt.manager(tmp_path / "checkpoints")
-    import orbax.checkpoint as ocp
-
     s = _state()
     mngr.save(
         0,
@@ -215,6 +214,33 @@ def test_policy_round_trip_acts_as_the_saved_agent(policy, tmp_path, monkeypatch
     assert not list(tmp_path.glob("**/*.partial"))
     monkeypatch.chdir(tmp_path)  # a relative path loads too (Orbax needs an absolute one)
     assert ckpt.load_policy("export")[0] == cfg
+
+
+@pytest.mark.parametrize(
+    "overrides, kept",
+    [
+        (["train.method=hil_serl", "agent.hidden_dims=[32,32]"], "params.actor."),
+        (["train.method=bc", "agent.policy.actor_hidden_dims=[32,32]"], "policy.params.flow."),
+        (
+            ["train.method=bc", "agent.policy.actor_hidden_dims=[32,32]", "agent.act_with=student"],
+            "policy.params.actor.",
+        ),
+    ],
+)
+def test_every_agent_kind_keeps_what_it_acts_with(overrides, kept, tmp_path):
+    cfg = config_lib.load_config(None, overrides)
+    spec = WindowInsertionEnv(cfg.env).observation_spec()
+    example = {k: jnp.zeros((1, *shape), dtype) for k, (shape, dtype) in spec.items()}
+    cls = ckpt.agent_class(cfg.method["agent"])
+    agent = jax.jit(lambda key: cls.create(key, example, ACTION_DIM, cfg.agent))(jax.random.key(3))
+    d = ckpt.save_policy(tmp_path / "p", cfg, agent)
+    saved = ocp.StandardCheckpointer().metadata(d / ckpt.POLICY_AGENT)
+    names = list(getattr(getattr(saved, "item_metadata", saved), "tree", saved))
+    assert names and all(n.startswith(kept) for n in names), names
+    _, loaded = ckpt.load_policy(d)
+    obs = jax.tree.map(lambda x: jnp.linspace(-1, 1, x.size).reshape(x.shape), example)
+    key = jax.random.key(5)
+    np.testing.assert_array_equal(_act(loaded, obs, key), _act(agent, obs, key))
 
 
 def test_policy_save_refuses_a_sweep_and_foreign_directories(policy, tmp_path):

@@ -51,6 +51,7 @@ def run_expert(installer, act, jit_env, init, steps, aim_rot_deg=(0, 0, 0), key=
     return False, steps, phases, mem
 
 
+@pytest.mark.slow  # ~1.5 min on 2 CPU cores (a 120-step MJX rollout)
 def test_expert_squares_up_and_seats_a_misaligned_start(installer, act, jit_env):
     init = InitialCondition.make(
         pos_offset=(0.004, -0.003, 0.002), rot_offset_deg=(3.0, -4.0, 4.5), friction=0.8

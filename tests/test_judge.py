@@ -51,6 +51,7 @@ def test_labels_match_a_python_loop():
     assert np.isnan(quiet["p"]["precision"]) and np.isnan(quiet["p"]["recall"])
 
 
+@pytest.mark.slow  # ~2.5 min on 2 CPU cores (unaided MJX rollouts from pinned starts)
 def test_fork_and_roll_on_pinned_starts(env, batch_env):
     """Fork both worlds at their start and push straight in, unaided: the aligned panel seats
     (a takeover there would have been unnecessary), the 5 deg yawed one jams (necessary); the

@@ -6,11 +6,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import jax
+import pytest
+
 from iil_jax import evaluate
 
 SHIPPED = Path(__file__).resolve().parents[1] / "experiments" / "policies" / "qc_fql_state"
 
 
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the guard of a machine without GPU")
 def test_the_shipped_policy_seats_12_of_16_held_out_starts_on_cpu():
     # 16 held-out starts (the evaluation key of its config), the agent alone, impl=jax on CPU
     report = evaluate.evaluate_checkpoint(SHIPPED, episodes=16)

@@ -47,6 +47,7 @@ def test_randomisation_varies_per_world(batch_env, jit_batch):
     assert not np.allclose(qpos[0], qpos[1])  # the arm really starts elsewhere (IK per world)
 
 
+@pytest.mark.slow  # ~1 min on 2 CPU cores
 def test_long_random_rollout_stays_finite_and_resets(batch_env, jit_batch):
     """600 control steps (a full horizon) of random actions over two worlds."""
     reset, _, step = jit_batch
