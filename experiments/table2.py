@@ -18,7 +18,7 @@ Warp backend cannot be vmapped).
 
     python experiments/table2.py --out experiments/table2 --impl warp --env-steps 500000
     python experiments/table2.py --out experiments/table2 --report-only      # tables, figure
-    python experiments/table2.py --out /tmp/t2 --methods bc,qc_fql --seeds 0,1 \\
+    python experiments/table2.py --out t2_try --methods bc,qc_fql --seeds 0,1 \\
         --set env.num_envs=4 qc_fql:agent.batch_size=32 ...                   # a small try
 """
 
