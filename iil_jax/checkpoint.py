@@ -178,14 +178,20 @@ def read_meta(path: str | Path, step: int | None = None) -> dict[str, Any]:
     return meta
 
 
-def _flat_shapes(tree: Any) -> dict[tuple, tuple]:
-    """{key path (names/indices): shape} of a tree's array leaves, for any pytree container."""
+def _names(path) -> tuple[str, ...]:
+    """A key path as names (dict keys, attribute names, sequence indices)."""
 
     def name(entry):
         for attr in ("key", "name", "idx"):
             if hasattr(entry, attr):
                 return str(getattr(entry, attr))
         return str(entry)
+
+    return tuple(name(e) for e in path)
+
+
+def _flat_shapes(tree: Any) -> dict[tuple, tuple]:
+    """{key path (names/indices): shape} of a tree's array leaves, for any pytree container."""
 
     # arrays and Orbax's array metadata have a shape and a dtype; a node that merely answers
     # `.shape` is not a leaf (MJX's Data delegates attributes to its impl part, and Warp's has
@@ -196,7 +202,7 @@ def _flat_shapes(tree: Any) -> dict[tuple, tuple]:
         return hasattr(x, "shape") and hasattr(x, "dtype")
 
     leaves = jax.tree_util.tree_flatten_with_path(tree, is_leaf=is_leaf)[0]
-    return {tuple(name(e) for e in path): tuple(x.shape) for path, x in leaves}
+    return {_names(path): tuple(x.shape) for path, x in leaves}
 
 
 def _check_shapes(saved: Any, abstract: Any, what: str, where: Path) -> None:
@@ -327,17 +333,17 @@ def _acting(raw: Any, paths: tuple[tuple[str, ...], ...]) -> dict[str, Any]:
     """{"a.b.c": leaf} of the leaves of `raw` under any of `paths` (key-path name prefixes)."""
     out = {}
     for path, leaf in jax.tree_util.tree_flatten_with_path(raw)[0]:
-        names = tuple(str(getattr(e, "key", getattr(e, "name", e))) for e in path)
+        names = _names(path)
         if any(names[: len(p)] == p for p in paths):
             out[".".join(names)] = leaf
     return out
 
 
-def _fill_acting(acting: dict[str, Any], abstract_raw: Any, paths) -> Any:
+def _fill_acting(acting: dict[str, Any], abstract_raw: Any) -> Any:
     """The raw tree shaped like `abstract_raw`: `acting`'s leaves where kept, else NaN/zeros."""
 
     def leaf(path, a):
-        names = ".".join(str(getattr(e, "key", getattr(e, "name", e))) for e in path)
+        names = ".".join(_names(path))
         if names in acting:
             return acting[names]
         fill = jnp.nan if jnp.issubdtype(a.dtype, jnp.floating) else 0
@@ -463,7 +469,7 @@ def load_policy(path: str | Path) -> tuple[Any, Any]:
         raise CheckpointError(
             f"{agent_dir}: could not be restored ({str(e).splitlines()[0]})"
         ) from e
-    agent = from_raw(_fill_acting(raw, abstract_raw, abstract.acting_paths), abstract)
+    agent = from_raw(_fill_acting(raw, abstract_raw), abstract)
     if not all(
         np.isfinite(np.asarray(x)).all()
         for x in jax.tree.leaves(raw)
