@@ -34,7 +34,7 @@ import jax
 import numpy as np
 import yaml
 
-from iil_jax import checkpoint, train
+from iil_jax import evaluate, train
 from iil_jax.envs import BatchEnv, EnvConfig, WindowInsertionEnv
 from iil_jax.installer import judge
 from iil_jax.installer import predicates as P
@@ -61,10 +61,8 @@ SETTINGS = {"before": BEFORE, "default": {}}
 def make_pilot(name: str, env: WindowInsertionEnv) -> tuple[judge.Pilot, dict]:
     """(pilot, description) for a pilot name (see the module docstring)."""
     if name.startswith("run:"):
-        path = name[4:]
         # a run directory (or one of its checkpoints), or a policy / export directory
-        load = checkpoint.load_policy if checkpoint.policy_dir(path) else checkpoint.restore_agent
-        cfg, agent = load(path)
+        cfg, agent, _, _ = evaluate.restore_source(name[4:])
         if cfg.env.obs_mode != env.cfg.obs_mode:
             raise SystemExit(f"{name}: trained on obs_mode={cfg.env.obs_mode}, env has "
                              f"{env.cfg.obs_mode}; pass --obs-mode {cfg.env.obs_mode}")  # fmt: skip
