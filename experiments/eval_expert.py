@@ -25,10 +25,10 @@ import jax
 import numpy as np
 
 from iil_jax.envs import BatchEnv, EnvConfig, SceneConfig, WindowInsertionEnv
-from iil_jax.evaluation import wilson_interval
+from iil_jax.installer.config import HUMAN_AIM, InstallerConfig
 from iil_jax.installer.expert import Installer
-from iil_jax.installer.predicates import HUMAN_AIM, InstallerConfig
 from iil_jax.installer.rollouts import evaluate_expert
+from iil_jax.training.evaluator import wilson_interval
 
 
 def summarise(stats: dict, control_dt: float) -> dict:

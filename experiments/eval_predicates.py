@@ -34,10 +34,11 @@ import jax
 import numpy as np
 import yaml
 
-from iil_jax import evaluate, train
+from iil_jax import evaluate
 from iil_jax.envs import BatchEnv, EnvConfig, WindowInsertionEnv
 from iil_jax.installer import judge
 from iil_jax.installer import predicates as P
+from iil_jax.installer.config import HUMAN_AIM, InstallerConfig
 from iil_jax.installer.expert import Installer
 from iil_jax.installer.sharing import ControlSharing
 
@@ -66,10 +67,10 @@ def make_pilot(name: str, env: WindowInsertionEnv) -> tuple[judge.Pilot, dict]:
         if cfg.env.obs_mode != env.cfg.obs_mode:
             raise SystemExit(f"{name}: trained on obs_mode={cfg.env.obs_mode}, env has "
                              f"{env.cfg.obs_mode}; pass --obs-mode {cfg.env.obs_mode}")  # fmt: skip
-        return judge.agent_pilot(agent, train.chunk_horizon(cfg)), {"method": cfg.train.method}
-    human = dataclasses.replace(P.InstallerConfig(), **P.HUMAN_AIM)
+        return judge.agent_pilot(agent, cfg.agent.horizon), {"method": cfg.train.method}
+    human = dataclasses.replace(InstallerConfig(), **HUMAN_AIM)
     if name == "demonstrator":
-        return judge.expert_pilot(Installer.make(env, human)), {"aim": P.HUMAN_AIM}
+        return judge.expert_pilot(Installer.make(env, human)), {"aim": HUMAN_AIM}
     if name == "expert":
         return judge.expert_pilot(Installer.make(env)), {"aim": "perfect"}
     if name.split(":")[0] == "noisy":  # noisy or noisy:SIGMA
@@ -157,7 +158,7 @@ def main() -> None:
             k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in pairs.split(",") if kv)
         }
     watchers = {
-        name: judge.with_overrides(P.InstallerConfig(), over) for name, over in settings.items()
+        name: judge.with_overrides(InstallerConfig(), over) for name, over in settings.items()
     }
     geom = Installer.make(env).geom
     hazard_installer = Installer.make(env)  # hazard thresholds are the same in every setting

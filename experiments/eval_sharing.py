@@ -33,8 +33,9 @@ import numpy as np
 from iil_jax.envs import BatchEnv, EnvConfig, SceneConfig, WindowInsertionEnv
 from iil_jax.installer import expert as E
 from iil_jax.installer import predicates as P
-from iil_jax.installer.rollouts import split_keys, tree_where
+from iil_jax.installer.rollouts import split_keys
 from iil_jax.installer.sharing import ControlSharing
+from iil_jax.pytree import where_worlds
 
 GROUPS = ("random/off", "random/on", "expert/off", "expert/on")
 
@@ -71,7 +72,7 @@ def make_run(sharing: ControlSharing, num_steps: int):
             ss, out = sharing.step(ss, action)
             new_cues = P.observe(ss.env)
             fresh = jax.vmap(lambda c, k: E.init_memory(cfg, geom, c, k))(new_cues, k_init)
-            pol_mem = tree_where(out["done"], fresh, new_mem)
+            pol_mem = where_worlds(out["done"], fresh, new_mem)
             m = out["metrics"]
             rec = {
                 "done": out["done"],

@@ -1,19 +1,22 @@
 """Orbax checkpoints of a training run, and restoring a trained agent from one.
 
 A run directory holds ``checkpoints/<epoch>/`` written by an Orbax ``CheckpointManager``. Each
-checkpoint has three items:
+checkpoint has two items:
 
-    agent   the learner pytree (parameters, target critic, optimiser states, its key, step)
-    state   everything else a resumed run needs to continue *exactly*: the offline and online
-            replay buffers, the collector (batched env state, installer memory, chunk queues)
-            and the counters; the online buffer is left out when ``train.checkpoint_buffer`` is
-            false, which makes checkpoints small but a resumed run no longer bit-identical
+    state   the whole `training.TrainState`, all a resumed run needs to continue *exactly*: the
+            agent (parameters, target critic, optimiser states, its key, step), the offline and
+            online replay buffers, the collector (batched env state, installer memory, chunk
+            queues), the epoch counter and the training key; the online buffer is left out when
+            ``train.checkpoint_buffer`` is false, which makes checkpoints small but a resumed
+            run no longer bit-identical
     meta    JSON: format version, the resolved config, epoch, env steps, seeds, logger totals
 
 Typed PRNG keys are stored as their raw ``uint32`` data and re-wrapped on restore (Orbax's
 array handlers take plain arrays). Restoring needs the abstract structure of the state, which the
 trainer builds from the saved config with ``jax.eval_shape``, so a checkpoint from a different
 config or code version fails with a message naming what does not match, never a silent reshape.
+`restore_agent` reads the state's ``agent`` alone, against the abstract agent of the class's own
+``create``, so evaluating or exporting a run builds no trainer.
 
 A *policy directory* (`save_policy` / `load_policy`) is what one seed's agent acts with, for
 evaluation without the trainer:
@@ -43,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 1 kept the agent and the rest of the state as two items
 CHECKPOINT_DIR = "checkpoints"
 POLICY_FORMAT = "iil_jax.policy/2"  # 1 held the whole agent
 POLICY_META = "meta.json"
@@ -124,25 +127,20 @@ def manager(root: str | Path, max_to_keep: int = 3, read_only: bool = False):
         # a save must finish before the next epoch donates or mutates the arrays it reads
         enable_async_checkpointing=False,
     )
-    handlers = {
-        "agent": ocp.StandardCheckpointHandler(),
-        "state": ocp.StandardCheckpointHandler(),
-        "meta": ocp.JsonCheckpointHandler(),
-    }
+    handlers = {"state": ocp.PyTreeCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()}
     return ocp.CheckpointManager(Path(root).absolute(), options=options, item_handlers=handlers)
 
 
-def save(mngr, epoch: int, agent: Any, state: Any, meta: dict[str, Any]) -> None:
-    """Writes checkpoint `epoch` (atomic: Orbax commits the directory only when complete)."""
+def save(mngr, epoch: int, state: Any, meta: dict[str, Any]) -> None:
+    """Writes checkpoint `epoch` of a `TrainState` (atomic: Orbax commits the directory only
+    when complete)."""
     import orbax.checkpoint as ocp
 
     meta = {"format_version": FORMAT_VERSION, "epoch": int(epoch), **meta}
     mngr.save(
         int(epoch),
         args=ocp.args.Composite(
-            agent=ocp.args.StandardSave(to_raw(agent)),
-            state=ocp.args.StandardSave(to_raw(state)),
-            meta=ocp.args.JsonSave(meta),
+            state=ocp.args.PyTreeSave(to_raw(state)), meta=ocp.args.JsonSave(meta)
         ),
     )
     mngr.wait_until_finished()
@@ -205,10 +203,14 @@ def _flat_shapes(tree: Any) -> dict[tuple, tuple]:
     return {_names(path): tuple(x.shape) for path, x in leaves}
 
 
-def _check_shapes(saved: Any, abstract: Any, what: str, where: Path) -> None:
-    """Compares the leaf paths and shapes Orbax recorded with the abstract tree expected."""
+def _check_shapes(saved: Any, abstract: Any, what: str, where: Path, part: bool = False) -> None:
+    """Compares the leaf paths and shapes Orbax recorded with the abstract tree expected; with
+    `part`, only the saved leaves under the abstract tree's top-level names."""
     saved = _flat_shapes(getattr(saved, "tree", saved))
     expected = _flat_shapes(abstract)
+    if part:
+        tops = {path[0] for path in expected}
+        saved = {path: shape for path, shape in saved.items() if path[0] in tops}
     missing, extra = sorted(set(expected) - set(saved)), sorted(set(saved) - set(expected))
     if missing or extra:
         first = "/".join((missing or extra)[0])
@@ -225,12 +227,9 @@ def _check_shapes(saved: Any, abstract: Any, what: str, where: Path) -> None:
             )
 
 
-def restore(
-    path: str | Path, abstract_agent: Any, abstract_state: Any | None, step: int | None = None
-) -> tuple[Any, Any, dict[str, Any]]:
-    """Restores (agent, state or None, meta) of the latest (or given) checkpoint under `path`.
-
-    `abstract_*` are typed trees of `jax.ShapeDtypeStruct` (from `jax.eval_shape`)."""
+def _restore_state(path: str | Path, abstract: Any, step: int | None, part: bool) -> tuple:
+    """(raw tree, meta) of the state item of checkpoint `step` (the latest by default),
+    restored against the raw abstract tree `abstract`; with `part`, only its top-level names."""
     import orbax.checkpoint as ocp
 
     root, step = locate(path, step)
@@ -238,71 +237,67 @@ def restore(
     meta = read_meta(root, step)
     mngr = manager(root, read_only=True)
     where = root / str(step)
-    items = {"agent": abstract_agent}
-    if abstract_state is not None:
-        items["state"] = abstract_state
     try:
-        saved_meta = mngr.item_metadata(step)
+        saved = mngr.item_metadata(step)
     except Exception as e:
         raise CheckpointError(f"{where}: unreadable ({e})") from e
-    for name, abstract in items.items():
-        saved = saved_meta.get(name) if hasattr(saved_meta, "get") else None
-        if saved is None:
-            raise CheckpointError(f"{where}: item '{name}' is missing (a partial checkpoint?)")
-        _check_shapes(saved, raw_abstract(abstract), name, where)
-    args = {
-        name: ocp.args.StandardRestore(raw_abstract(abstract)) for name, abstract in items.items()
-    }
+    saved = saved.get("state") if hasattr(saved, "get") else None
+    if saved is None:
+        raise CheckpointError(f"{where}: item 'state' is missing (a partial checkpoint?)")
+    _check_shapes(saved, abstract, "state", where, part=part)
+    abstract = on_this_device(abstract)
+    args = ocp.args.PyTreeRestore(
+        abstract,
+        restore_args=ocp.checkpoint_utils.construct_restore_args(abstract),
+        partial_restore=part,
+    )
     try:
-        out = mngr.restore(step, args=ocp.args.Composite(**args))
+        raw = mngr.restore(step, args=ocp.args.Composite(state=args))["state"]
     except Exception as e:
         raise CheckpointError(f"{where}: could not be restored ({str(e).splitlines()[0]})") from e
-    agent = from_raw(out["agent"], abstract_agent)
-    state = from_raw(out["state"], abstract_state) if abstract_state is not None else None
-    for name, tree in (("agent", agent), ("state", state)):
-        if tree is not None and not all(
-            np.isfinite(np.asarray(x)).all()
-            for x in jax.tree.leaves(to_raw(tree))
-            if np.issubdtype(np.asarray(x).dtype, np.floating)
-        ):
-            raise CheckpointError(f"{where}: {name} holds non-finite values (corrupt checkpoint)")
-    return agent, state, meta
+    if not all(
+        np.isfinite(np.asarray(x)).all()
+        for x in jax.tree.leaves(raw)
+        if np.issubdtype(np.asarray(x).dtype, np.floating)
+    ):
+        raise CheckpointError(f"{where}: the state holds non-finite values (corrupt checkpoint)")
+    return raw, meta
+
+
+def restore(
+    path: str | Path, abstract_state: Any, step: int | None = None
+) -> tuple[Any, dict[str, Any]]:
+    """(state, meta) of the latest (or given) checkpoint under `path`: the whole `TrainState`
+    a run resumes from. `abstract_state` is its typed tree of `jax.ShapeDtypeStruct` (from
+    `jax.eval_shape`, `training.loop.abstract_state`)."""
+    raw, meta = _restore_state(path, raw_abstract(abstract_state), step, part=False)
+    return from_raw(raw, abstract_state), meta
 
 
 def restore_agent(path: str | Path, step: int | None = None) -> tuple[Any, Any]:
-    """(config, agent) of the latest (or given) checkpoint of a run directory.
+    """(config, agent) of the latest (or given) checkpoint of a run directory, without the
+    trainer: only the state's ``agent`` is read, against `abstract_policy` of the saved config
+    (no buffer, env state or Stage I program is built).
 
     With a seed sweep the agent carries a leading seed axis; `meta['seeds']` names them."""
     from iil_jax import config as config_lib
-    from iil_jax import train
 
-    root, step = locate(path, step)
-    step = latest_step(root, step)
-    meta = read_meta(root, step)
+    meta = read_meta(path, step)
     try:
         cfg = config_lib.build_config(meta["config"])
     except (KeyError, config_lib.ConfigError) as e:
         raise CheckpointError(f"{path}: the saved config is not valid for this version: {e}") from e
-    # the agent's shapes do not depend on the physics backend: trace them under impl=jax, which
-    # needs neither Warp nor a GPU (a warp-trained run restores on a CPU)
-    abstract_cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, impl="jax"))
-    abstract_agent, _ = train.abstract_train_state(abstract_cfg, len(meta.get("seeds", [0])))
-    agent, _, _ = restore(root, abstract_agent, None, step)
-    return cfg, agent
+    abstract = abstract_policy(cfg, len(meta.get("seeds", [0])))
+    raw, _ = _restore_state(path, {"agent": raw_abstract(abstract)}, step, part=True)
+    return cfg, from_raw(raw["agent"], abstract)
 
 
 # ---------------------------------------------------------------------------------- policies
-def agent_class(kind: str) -> type:
-    """The agent class of `config.METHODS[...]['agent']` (the same table as `train.AGENTS`,
-    which this module cannot import: train imports checkpoint)."""
-    from iil_jax.agents import FlowBCAgent, QCFQLAgent, SACAgent
-
-    return {"qc_fql": QCFQLAgent, "sac": SACAgent, "flow_bc": FlowBCAgent}[kind]
-
-
-def abstract_policy(cfg: Any) -> Any:
-    """Shapes and dtypes of one seed's agent for `cfg`: ``jax.eval_shape`` of its class's
-    ``create`` on a batch of one observation of the env's spec (nothing compiles or runs)."""
+def abstract_policy(cfg: Any, num_seeds: int = 1) -> Any:
+    """Shapes and dtypes of the agent for `cfg`: ``jax.eval_shape`` of its class's ``create``
+    on a batch of one observation of the env's spec (nothing compiles or runs), with a leading
+    seed axis for `num_seeds` > 1."""
+    from iil_jax.agents import AGENTS
     from iil_jax.envs import ACTION_DIM, WindowInsertionEnv
 
     # the observation spec depends on obs_mode alone; impl=jax builds without Warp or a GPU
@@ -311,11 +306,14 @@ def abstract_policy(cfg: Any) -> Any:
         k: jax.ShapeDtypeStruct((1, *shape), dtype)
         for k, (shape, dtype) in env.observation_spec().items()
     }
-    cls = agent_class(cfg.method["agent"])
+    cls = AGENTS[cfg.method["agent"]]
 
     def create(key, obs):
         return cls.create(key, obs, ACTION_DIM, cfg.agent)
 
+    if num_seeds > 1:
+        keys = jax.random.split(jax.random.key(0), num_seeds)
+        return jax.eval_shape(jax.vmap(create, in_axes=(0, None)), keys, example)
     return jax.eval_shape(create, jax.random.key(0), example)
 
 
@@ -366,10 +364,11 @@ def save_policy(
     import orbax.checkpoint as ocp
 
     from iil_jax import config as config_lib
+    from iil_jax.agents import AGENTS
 
     directory = Path(directory).absolute()
     kind = cfg.method["agent"]
-    cls = agent_class(kind)
+    cls = AGENTS[kind]
     if not isinstance(agent, cls):
         raise CheckpointError(
             f"{directory}: method {cfg.train.method!r} acts with a {cls.__name__}, got a "

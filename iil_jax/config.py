@@ -161,9 +161,9 @@ def validate_tree(cfg: Any, path: str = "") -> None:
 
 # ----------------------------------------------------------------------------- the schema
 # Imported late so that `iil_jax.config`'s loader stays usable without the heavy modules.
-from iil_jax.agents import FlowBCConfig, QCFQLConfig, SACConfig  # noqa: E402
+from iil_jax.agents import AGENT_CONFIGS, QCFQLConfig  # noqa: E402
 from iil_jax.envs.window_insertion import EnvConfig  # noqa: E402
-from iil_jax.installer.predicates import InstallerConfig  # noqa: E402
+from iil_jax.installer.config import InstallerConfig  # noqa: E402
 
 # Table 2 of the paper: each method is an agent kind plus protocol switches.
 METHODS: dict[str, dict[str, Any]] = {
@@ -173,7 +173,6 @@ METHODS: dict[str, dict[str, Any]] = {
     "qc_fql_no_interv": {"agent": "qc_fql", "online": True, "interventions": False},
     "qc_fql": {"agent": "qc_fql", "online": True, "interventions": True},
 }
-AGENT_CONFIGS: dict[str, type] = {"qc_fql": QCFQLConfig, "sac": SACConfig, "flow_bc": FlowBCConfig}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,6 +182,9 @@ class TrainConfig:
     method: str = "qc_fql"  # one of METHODS (Table 2)
     seed: int = 0  # one seed; see `seeds` for a vmapped sweep
     num_demos: int = 20  # Stage I: expert episodes recorded as demonstrations
+    demos_path: str = ""  # Stage I from a recorded demo set (`python -m iil_jax.demos`, or a
+    # person's, in the `iil_jax.data.demos` format): its first num_demos episodes replace the
+    # scripted demonstrator's ("": the demonstrator records them in the run)
     demo_aim: str = "human"  # Stage I expert's aim: "human" (jams and recoveries, multimodal,
     # as the paper's installer) or "perfect" (installer.aim_* as configured)
     bc_steps: int = 2000  # Stage I: behaviour-cloning updates on the demonstrations

@@ -4,7 +4,9 @@ Rolls the expert out over a batch of randomised worlds (one jitted, scanned prog
 `--steps` lockstep steps; rounds repeat that same program until enough episodes succeeded), keeps
 the successful episodes and writes them in the format of `iil_jax.data.demos` (DIR/metadata.json
 and DIR/steps.npz). By default the expert aims like a human (`HUMAN_AIM`), so the demonstrations
-contain jams and the recoveries that resolve them, pivoting left or right at random.
+contain jams and the recoveries that resolve them, pivoting left or right at random. A run
+trains on the set with ``--set train.demos_path=DIR`` (Stage I's data instead of the scripted
+demonstrator's).
 """
 
 from __future__ import annotations
@@ -19,8 +21,8 @@ import numpy as np
 
 from iil_jax.data import demos as demo_format
 from iil_jax.envs import BatchEnv, EnvConfig, WindowInsertionEnv
+from iil_jax.installer.config import HUMAN_AIM, InstallerConfig
 from iil_jax.installer.expert import PHASES, RECOVERY_PHASES, Installer
-from iil_jax.installer.predicates import HUMAN_AIM, InstallerConfig
 from iil_jax.installer.rollouts import expert_rollout, init_carry
 
 EXTRAS = ("phase", "pivot_dir")  # per-step annotations stored with the demos
@@ -84,12 +86,20 @@ def main(argv: list[str] | None = None) -> int:
         help="the expert's aim: a human's (jams and recoveries) or perfect (no jams)",
     )
     parser.add_argument("--impl", default="jax", help="MJX implementation: jax or warp")
+    parser.add_argument(
+        "--obs-mode",
+        choices=("state", "privileged", "pixels"),
+        default="state",
+        help="the observations stored: those of the runs that will train on the set "
+        "(train.demos_path; env.obs_mode must match)",
+    )
     args = parser.parse_args(argv)
     for key in ("num", "num_envs", "steps", "max_rounds"):
         if getattr(args, key) < 1:
             parser.error(f"--{key.replace('_', '-')} must be >= 1")
 
-    env = WindowInsertionEnv(EnvConfig(impl=args.impl, num_envs=args.num_envs))
+    env_cfg = EnvConfig(impl=args.impl, num_envs=args.num_envs, obs_mode=args.obs_mode)
+    env = WindowInsertionEnv(env_cfg)
     inst_cfg = InstallerConfig(**(HUMAN_AIM if args.aim == "human" else {}))
     installer = Installer.make(env, inst_cfg)
     episodes, stats = record(

@@ -57,10 +57,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from iil_jax import checkpoint, evaluation, train
+from iil_jax import checkpoint
 from iil_jax import config as config_lib
-from iil_jax.envs import ACTION_DIM, BatchEnv, InitialCondition, scene, viewer
+from iil_jax.envs import BatchEnv, InitialCondition, scene, viewer
 from iil_jax.installer import predicates
+from iil_jax.training import evaluator, phases
+from iil_jax.training.loop import seed_slice
 
 PIN_FIELDS = ("pos_offset", "rot_offset_deg", "friction")
 HOLD_LAST = 6  # control periods the last frame of each video episode stays on screen
@@ -136,44 +138,33 @@ def starts(env, key_reset: jax.Array, n: int, pin: InitialCondition, mask: jax.A
     return InitialCondition(*fields)
 
 
-def _freeze(finished: jax.Array, old, new, n: int):
-    """Finished worlds keep their last state (leaves without a world axis, e.g. Warp's shared
-    contact buffers, are scratch and take the new value)."""
-
-    def leaf(a, b):
-        if a.ndim and a.shape[0] == n:
-            return jnp.where(finished.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
-        return b
-
-    return jax.tree.map(leaf, old, new)
-
-
 # ---------------------------------------------------------------------------------- episode loop
 @functools.lru_cache(maxsize=4)
 def make_evaluate(cfg: config_lib.Config, n: int):
     """Jitted ``evaluate(agent, key, pin, mask) -> dict`` of ``n`` held-out episodes (cached per
     config: evaluating another checkpoint or condition of the same run compiles nothing new).
 
-    The episode loop is the trainer's own (`train.make_train(cfg).evaluate`, which also counts
+    The episode loop is the trainer's own (`training.evaluator.evaluate`, which also counts
     hazards per step); this adds the partially pinned starts: one program serves randomised and
     pinned starts (`pin`, `mask` are traced). Outputs as the trainer's, plus ``start`` (the
     episodes' InitialCondition, leaves ``[n, 3]`` / ``[n, 5]``). `cfg.train.eval_episodes`
     must be `n`."""
-    phases = train.make_train(cfg)
+    p = phases.protocol(cfg)
 
     def evaluate(agent, key, pin, mask):
-        init = starts(phases.env, jax.random.split(key)[0], n, pin, mask)
-        return {**phases.evaluate(agent, key, init), "start": init}
+        init = starts(p.env, jax.random.split(key)[0], n, pin, mask)
+        return {**evaluator.evaluate(p, agent, key, init), "start": init}
 
     return jax.jit(evaluate)
 
 
-def summarise(out: dict[str, Any], full_depth: float, control_dt: float) -> dict[str, Any]:
-    """One seed's report (JSON-ready) from `make_evaluate`'s numpy outputs."""
-    row = evaluation.summarise(out, full_depth, control_dt)
+def seed_report(out: dict[str, Any], full_depth: float, control_dt: float) -> dict[str, Any]:
+    """One seed's report (JSON-ready) from `make_evaluate`'s numpy outputs: the trainer's
+    `eval/` row (`evaluator.eval_row`) with per-episode detail."""
+    row = evaluator.eval_row(out, full_depth, control_dt)
     success = np.asarray(out["success"], bool)
     steps = np.asarray(out["steps"])
-    modes = evaluation.failure_modes(out, full_depth)
+    modes = evaluator.failure_modes(out, full_depth)
     seat_s = steps[success] * control_dt
     start = out["start"]
     hazards = {
@@ -186,7 +177,7 @@ def summarise(out: dict[str, Any], full_depth: float, control_dt: float) -> dict
         "successes": int(success.sum()),
         "success_rate": row["eval/success_rate"],
         "success_ci95": [row["eval/success_ci_low"], row["eval/success_ci_high"]],
-        "failures": {m: row[f"eval/failure/{m}"] for m in evaluation.FAILURE_MODES},
+        "failures": {m: row[f"eval/failure/{m}"] for m in evaluator.FAILURE_MODES},
         "time_to_seat_s": {
             "mean": float(seat_s.mean()) if seat_s.size else None,
             "median": float(np.median(seat_s)) if seat_s.size else None,
@@ -218,52 +209,20 @@ def summarise(out: dict[str, Any], full_depth: float, control_dt: float) -> dict
 def make_video_rollout(cfg: config_lib.Config, n_total: int, k: int):
     """Jitted ``rollout(agent, key, pin, mask)``: episodes 0..k-1 of the `n_total`-episode set
     (same starts; the policy's noise is drawn anew), recorded every step for `cfg.env.horizon`
-    steps: qpos ``[T+1, k, nq]``, alive ``[T+1, k]`` (the frame belongs to the episode), depth
-    (m) and contact force (N) ``[T+1, k]``, success ``[k]``."""
-    phases = train.make_train(cfg)
-    one = BatchEnv.sized(phases.env, k)
-    env, h = one.env, phases.horizon
+    steps by the evaluator's episode loop: qpos ``[T+1, k, nq]``, alive ``[T+1, k]`` (the frame
+    belongs to the episode), depth (m) and contact force (N) ``[T+1, k]``, success ``[k]``."""
+    p = phases.protocol(cfg)
+    one = BatchEnv.sized(p.env, k)
 
     def rollout(agent, key, pin, mask):
         key_reset, key_act = jax.random.split(key)
         keys = jax.random.split(key_reset, n_total)[:k]
-        init = jax.tree.map(lambda x: x[:k], starts(env, key_reset, n_total, pin, mask))
+        init = jax.tree.map(lambda x: x[:k], starts(p.env, key_reset, n_total, pin, mask))
         state = one.reset_worlds(keys, init)
-
-        def record(s, alive):
-            m = s.metrics
-            return {
-                "qpos": s.data.qpos,
-                "alive": alive,
-                "depth": m["env/insertion_depth"],
-                "force": m["env/max_contact_force"],
-            }
-
-        def body(carry, key_a):
-            state, finished, success, chunk, index = carry
-            need = index >= h
-            chunk = jnp.where(need[:, None], agent.sample_actions(state.obs, key_a), chunk)
-            index = jnp.where(need, 0, index)
-            action = chunk.reshape(-1, h, ACTION_DIM)[jnp.arange(k), index]
-            nxt = _freeze(finished, state, one.step_worlds(state, action), k)
-            success = success | (~finished & (nxt.info["success"] > 0))
-            rec = record(nxt, ~finished)
-            finished = finished | (nxt.done > 0)
-            return (nxt, finished, success, chunk, index + 1), rec
-
-        carry = (
-            state,
-            jnp.zeros(k, bool),
-            jnp.zeros(k, bool),
-            jnp.zeros((k, h * ACTION_DIM)),
-            jnp.full((k,), h, jnp.int32),
+        out = evaluator.run_episodes(
+            one, agent, state, key_act, p.horizon, cfg.env.horizon, cfg.installer, record=True
         )
-        first = record(state, jnp.ones(k, bool))
-        (_, _, success, _, _), recs = jax.lax.scan(
-            body, carry, jax.random.split(key_act, cfg.env.horizon)
-        )
-        recs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, recs)
-        return {**recs, "success": success}
+        return {**out["frames"], "success": out["success"]}
 
     return jax.jit(rollout)
 
@@ -278,7 +237,7 @@ def make_drawer(cfg: config_lib.Config, size: int, chunk: int = 32):
     from iil_jax.envs import render
     from iil_jax.envs.window_insertion import CAMERAS
 
-    env = train.make_train(cfg).env
+    env = phases.protocol(cfg).env
     renderer = render.Renderer.build(env.mj_model, CAMERAS, size, size)
     template = mjx.make_data(env.smooth_model)
 
@@ -441,10 +400,6 @@ def _step_of(source: Path, step: int | None) -> int | None:
     return step
 
 
-def _seed_slice(tree: Any, i: int, num_seeds: int) -> Any:
-    return tree if num_seeds == 1 else jax.tree.map(lambda x: x[i], tree)
-
-
 def restore_source(
     source: str | Path, step: int | None = None, seed_index: int | None = None
 ) -> tuple[config_lib.Config, Any, list[int], dict[str, Any]]:
@@ -522,7 +477,7 @@ def evaluate_checkpoint(
     cfg = dataclasses.replace(
         saved_cfg, train=dataclasses.replace(saved_cfg.train, eval_episodes=episodes)
     )
-    full_depth = float(train.make_train(cfg).installer.geom.full_depth)
+    full_depth = phases.protocol(cfg).full_depth
     key = jax.random.key(cfg.train.eval_seed)
     run = make_evaluate(cfg, episodes)
     pin, mask = condition.arrays()
@@ -530,8 +485,8 @@ def evaluate_checkpoint(
     per_seed = []
     for i in chosen:
         t0 = time.perf_counter()
-        out = jax.device_get(run(_seed_slice(agent, i, len(seeds)), key, pin, mask))
-        report = {"seed": seeds[i], **summarise(out, full_depth, cfg.env.control_dt)}
+        out = jax.device_get(run(seed_slice(agent, i, len(seeds)), key, pin, mask))
+        report = {"seed": seeds[i], **seed_report(out, full_depth, cfg.env.control_dt)}
         report["eval_s"] = time.perf_counter() - t0
         per_seed.append(report)
     result: dict[str, Any] = {
@@ -564,7 +519,7 @@ def evaluate_checkpoint(
     if video_path is not None:
         i = chosen[0]
         result["video"] = video(
-            cfg, _seed_slice(agent, i, len(seeds)), key, condition, video_episodes,
+            cfg, seed_slice(agent, i, len(seeds)), key, condition, video_episodes,
             episodes, Path(video_path), video_size, video_stride,
         )  # fmt: skip
         result["video"]["seed"] = seeds[i]

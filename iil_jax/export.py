@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from iil_jax import config as config_lib
-from iil_jax.agents import FlowBCAgent, QCFQLAgent, SACAgent
+from iil_jax.agents import AGENTS, FlowBCAgent, QCFQLAgent, SACAgent
 from iil_jax.envs.window_insertion import (
     ACTION_DIM,
     CAMERAS,
@@ -51,7 +51,6 @@ from iil_jax.envs.window_insertion import (
 )
 
 FORMAT = "iil_jax.export/1"
-AGENT_TYPES = {"qc_fql": QCFQLAgent, "sac": SACAgent, "flow_bc": FlowBCAgent}
 PARITY_TOLERANCE = 1e-4  # the export's own check; the tests hold it to 1e-5
 ObsSpec = Mapping[str, tuple[tuple[int, ...], Any]]
 
@@ -67,7 +66,7 @@ class ExportError(ValueError):
 
 def default_obs_spec(cfg: config_lib.Config) -> dict[str, tuple[tuple[int, ...], Any]]:
     """The observation the env of ``cfg`` produces (only the keys an actor can consume)."""
-    mode, enc = cfg.env.obs_mode, _policy_config(cfg.agent).encoder
+    mode, enc = cfg.env.obs_mode, cfg.agent.encoder
     vector = {"state": STATE_DIM, "privileged": PRIVILEGED_DIM}  # the env's key is the mode
     if mode in vector:
         return {mode: ((vector[mode],), jnp.float32)}
@@ -79,10 +78,6 @@ def default_obs_spec(cfg: config_lib.Config) -> dict[str, tuple[tuple[int, ...],
         f"env.obs_mode={mode!r}: the agents act on 'state', 'privileged' or camera images; "
         "there is no actor to export for this mode"
     )
-
-
-def _policy_config(agent_cfg: Any) -> Any:
-    return agent_cfg.policy if hasattr(agent_cfg, "policy") else agent_cfg
 
 
 def _example_obs(spec: ObsSpec, batch: int = 1) -> dict[str, jax.ShapeDtypeStruct]:
@@ -166,7 +161,7 @@ def torch_state_dict(prefix: str, params: Any) -> dict[str, np.ndarray]:
 
 def encoder_spec(agent_cfg: Any, obs_spec: ObsSpec) -> dict[str, Any]:
     """The torch encoder's constructor arguments (``policy.json['encoder']``)."""
-    enc = _policy_config(agent_cfg).encoder
+    enc = agent_cfg.encoder
     cameras = [k for k in enc.image_keys if k in obs_spec]
     if not cameras:
         if enc.state_key not in obs_spec:
@@ -370,9 +365,9 @@ def export_agent(
     if method not in config_lib.METHODS:
         raise ExportError(f"unknown method {method!r}; known: {', '.join(config_lib.METHODS)}")
     kind = config_lib.METHODS[method]["agent"]
-    if not isinstance(agent, AGENT_TYPES[kind]):
+    if not isinstance(agent, AGENTS[kind]):
         raise ExportError(
-            f"method {method!r} trains a {AGENT_TYPES[kind].__name__}, got "
+            f"method {method!r} trains a {AGENTS[kind].__name__}, got "
             f"{type(agent).__name__}; the checkpoint and its config do not belong together"
         )
     if agent.config != cfg.agent:
@@ -452,7 +447,7 @@ def export_agent(
         },
         "encoder": enc,
         # float32 here; training may have run the backbone in bf16 over the same weights
-        "trained_backbone_dtype": _policy_config(cfg.agent).encoder.dtype,
+        "trained_backbone_dtype": cfg.agent.encoder.dtype,
         "networks": networks,
         "agent_step": int(policy_agent.step),
         "config": config_lib.to_dict(cfg),

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from iil_jax.agents import networks as nets
-from iil_jax.agents.bc import FlowBCAgent, FlowBCConfig, GaussianBCAgent, GaussianBCConfig
+from iil_jax.agents.bc import FlowBCAgent, FlowBCConfig
 from iil_jax.agents.qc_fql import QCFQLAgent, QCFQLConfig
 from iil_jax.agents.sac import SACAgent, SACConfig
 
@@ -161,9 +161,6 @@ AGENTS = {
         horizon=2, flow_steps=2, actor_hidden_dims=(16,), critic_hidden_dims=(16,),
         augment_pad=pad, encoder=ENCODER,
     )), 2),
-    "gaussian_bc": lambda pad: (GaussianBCAgent, GaussianBCConfig(
-        horizon=2, hidden_dims=(16,), augment_pad=pad, encoder=ENCODER
-    ), 2),
 }  # fmt: skip
 
 
@@ -172,7 +169,7 @@ SLOW = pytest.mark.slow  # ~10-30 s each on 2 CPU cores; QC-FQL and SAC stay in 
 
 @pytest.mark.parametrize(
     "name",
-    ["qc_fql", "sac", pytest.param("flow_bc", marks=SLOW), pytest.param("gaussian_bc", marks=SLOW)],
+    ["qc_fql", "sac", pytest.param("flow_bc", marks=SLOW)],
 )
 def test_pixel_updates_stay_finite_and_trace_once(name):
     chex.clear_trace_counter()  # the counter is per code location, shared by parametrisations
@@ -197,17 +194,20 @@ def test_pixel_updates_stay_finite_and_trace_once(name):
 
 
 def test_updates_crop_inside_jit_with_the_agents_rng():
-    """Gaussian BC draws nothing random but the crop, so its loss shows where the shifts come
-    from: the same agent and batch give the same step, another agent key a different one, and
-    without padding the key changes nothing."""
+    """The crops are drawn inside the jitted update from the agent's own key: one key gives
+    one crop, another key another (none without padding), and every update advances the key."""
     batch = pixel_batch(jax.random.key(0), 4, 2)
-    update = jax.jit(lambda a, b: a.update(b))
+    crop = jax.jit(lambda k, b, pad: nets.augment_batch(k, b, ENCODER, pad), static_argnums=2)
     for pad in (0, PAD):
-        cls, config, _ = AGENTS["gaussian_bc"](pad)
+        once = crop(jax.random.key(1), batch, pad)
+        chex.assert_trees_all_equal(once, crop(jax.random.key(1), batch, pad))
+        other = crop(jax.random.key(7), batch, pad)
+        moved = not np.array_equal(once["observations"]["wrist"], other["observations"]["wrist"])
+        assert moved == (pad > 0), pad
+    update = jax.jit(lambda a, b: a.update(b))
+    for name in ("qc_fql", "sac"):
+        cls, config, horizon = AGENTS[name](PAD)
+        batch = pixel_batch(jax.random.key(0), 4, horizon)
         agent = cls.create(jax.random.key(1), batch["observations"], ACT_DIM, config)
-        loss = update(agent, batch)[1]["actor/loss"]
-        assert update(agent, batch)[1]["actor/loss"] == loss
-        rekeyed = update(agent.replace(rng=jax.random.key(7)), batch)[1]["actor/loss"]
-        assert (rekeyed != loss) == (pad > 0), pad
         stepped, _ = update(agent, batch)
         assert not jnp.array_equal(jax.random.key_data(stepped.rng), jax.random.key_data(agent.rng))

@@ -1,5 +1,5 @@
-"""BC baselines and the multimodality claim: flow teacher + student keep both modes, a Gaussian
-averages them."""
+"""The flow BC baseline and the multimodality claim: flow teacher and student keep both modes of
+a bimodal demonstration set (where a unimodal Gaussian fit would sit between them)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from iil_jax.agents.bc import FlowBCAgent, FlowBCConfig, GaussianBCAgent, GaussianBCConfig
+from iil_jax.agents.bc import FlowBCAgent, FlowBCConfig
 from iil_jax.agents.qc_fql import QCFQLConfig
 
 HORIZON, ACT_DIM, OBS_DIM, MODE = 2, 1, 4, 0.8
@@ -47,7 +47,7 @@ def train_on_fresh_batches(agent, steps, batch_size, seed):
     return jax.jit(lambda a: jax.lax.scan(body, a, keys))(agent)
 
 
-def test_flow_keeps_both_modes_where_a_gaussian_averages():
+def test_flow_keeps_both_modes():
     # Tiny nets need more (cheap) steps and a larger learning rate than the defaults.
     policy = QCFQLConfig(
         horizon=HORIZON, actor_hidden_dims=(64, 64), critic_hidden_dims=(8,), learning_rate=3e-3
@@ -55,11 +55,6 @@ def test_flow_keeps_both_modes_where_a_gaussian_averages():
     example = bimodal_batch(jax.random.key(0), 2)["observations"]
     flow = FlowBCAgent.create(jax.random.key(1), example, ACT_DIM, FlowBCConfig(policy=policy))
     flow, info = train_on_fresh_batches(flow, steps=10_000, batch_size=128, seed=2)
-    gauss_config = GaussianBCConfig(
-        horizon=HORIZON, hidden_dims=(64, 64), learning_rate=3e-3, loss="nll"
-    )
-    gauss = GaussianBCAgent.create(jax.random.key(3), example, ACT_DIM, gauss_config)
-    gauss, _ = train_on_fresh_batches(gauss, steps=2_000, batch_size=128, seed=4)
 
     # Each rate below is a fraction of n_test = 512 sampled chunks. The keys are fixed, so a run
     # is deterministic on one stack; the margins are for what moves it: other library versions
@@ -69,7 +64,7 @@ def test_flow_keeps_both_modes_where_a_gaussian_averages():
     # threshold failed); mode +0.8 picked 0.48-0.555; coherent 0.998-1.0. The binomial standard
     # error at n = 512 is 0.014 at p = 0.885 (0.022 at most); training seeds moved the student's
     # rate by up to 0.06. Hence near a mode >= 0.8 (6 standard errors and more than that seed
-    # spread below the lowest rate seen; the Gaussian, averaging the modes, stays < 0.05), each
+    # spread below the lowest rate seen; a Gaussian, averaging the modes, stays < 0.05), each
     # mode 0.3-0.7 (>= 6 standard errors from every measured rate) and coherent > 0.95.
     n_test = 512
     test_obs = bimodal_batch(jax.random.key(5), n_test)["observations"]
@@ -81,48 +76,8 @@ def test_flow_keeps_both_modes_where_a_gaussian_averages():
         assert 0.3 < float(jnp.mean(chunks[:, 0] > 0)) < 0.7, name  # both modes, not one
         # Chunks are coherent: both steps of a chunk pick the same mode.
         assert float(jnp.mean(jnp.sign(chunks[:, 0]) == jnp.sign(chunks[:, 1]))) > 0.95, name
-    mean = gauss.sample_actions(test_obs, jax.random.key(8))
-    assert near_a_mode(mean).mean() < 0.05
-    assert float(jnp.mean(jnp.abs(mean))) < 0.3  # the mean sits between the modes
     assert float(info["actor/flow_loss"][-100:].mean()) < float(
         info["actor/flow_loss"][:100].mean()
-    )
-
-
-@pytest.mark.parametrize("loss", ["mse", "nll"])
-def test_gaussian_bc_learns_a_fixed_batch_and_traces_once(loss):
-    chex.clear_trace_counter()  # the counter is per code location, shared by parametrisations
-    key_obs, key_act = jax.random.split(jax.random.key(0))
-    batch = bimodal_batch(key_obs, 32)
-    batch["actions"] = jnp.tanh(jax.random.normal(key_act, (32, 3 * 2)))
-    batch["valid"] = jnp.ones((32, 3)).at[:8, 2].set(0.0)  # some chunks end early
-    config = GaussianBCConfig(horizon=3, hidden_dims=(32, 32), loss=loss)
-    agent = GaussianBCAgent.create(jax.random.key(1), batch["observations"], 2, config)
-
-    @jax.jit
-    @chex.assert_max_traces(n=1)
-    def update(agent, batch):
-        return agent.update(batch)
-
-    losses = []
-    for _ in range(200):
-        agent, info = update(agent, batch)
-        losses.append(float(info["actor/loss"]))
-    assert np.all(np.isfinite(losses))
-    assert np.mean(losses[-10:]) < np.mean(losses[:10]) - 0.05
-    chex.assert_tree_all_finite(agent.params)
-    actions = agent.sample_actions(batch["observations"], jax.random.key(2))
-    assert actions.shape == (32, 6) and float(jnp.max(jnp.abs(actions))) <= 1.0
-
-
-def test_gaussian_bc_ignores_steps_after_the_episode_end():
-    batch = bimodal_batch(jax.random.key(0), 8)
-    config = GaussianBCConfig(horizon=HORIZON, hidden_dims=(16,))
-    agent = GaussianBCAgent.create(jax.random.key(1), batch["observations"], ACT_DIM, config)
-    batch["valid"] = batch["valid"].at[:, 1].set(0.0)
-    garbage = batch | {"actions": batch["actions"].at[:, 1].set(123.0)}
-    np.testing.assert_allclose(
-        agent.loss(agent.params, batch)[0], agent.loss(agent.params, garbage)[0]
     )
 
 
@@ -131,8 +86,6 @@ def test_flow_bc_config_and_student_acting():
         FlowBCConfig(act_with="both").validate()
     with pytest.raises(ValueError, match="horizon"):
         FlowBCConfig(policy=QCFQLConfig(horizon=0)).validate()
-    with pytest.raises(ValueError, match="loss"):
-        GaussianBCConfig(loss="l1").validate()
     policy = QCFQLConfig(horizon=HORIZON, actor_hidden_dims=(16,), critic_hidden_dims=(8,))
     batch = bimodal_batch(jax.random.key(0), 8)
     agent = FlowBCAgent.create(

@@ -20,12 +20,13 @@ from mujoco import mjx
 
 from iil_jax import checkpoint as ckpt
 from iil_jax import config as config_lib
+from iil_jax.agents import AGENT_CONFIGS, AGENTS
 from iil_jax.envs import ACTION_DIM, WindowInsertionEnv
 
 
 def _state(width=3):
     return {
-        "params": {"w": jnp.arange(2 * width, dtype=jnp.float32).reshape(2, width)},
+        "agent": {"w": jnp.arange(2 * width, dtype=jnp.float32).reshape(2, width)},
         "key": jax.random.key(7),
         "keys": jax.random.split(jax.random.key(1), 4),
         "empty": jnp.zeros((0, 5)),  # e.g. an MJX contact array of a contact-free model
@@ -35,20 +36,19 @@ def _state(width=3):
 
 def _save(root, state, epoch=1, meta=None):
     mngr = ckpt.manager(root)
-    ckpt.save(mngr, epoch, state["params"], state, meta or {"config": {"a": 1}, "seeds": [0]})
+    ckpt.save(mngr, epoch, state, meta or {"config": {"a": 1}, "seeds": [0]})
     return mngr
 
 
 def _abstract(state):
-    return jax.eval_shape(lambda: state["params"]), jax.eval_shape(lambda: state)
+    return jax.eval_shape(lambda: state)
 
 
 def test_round_trip_is_exact_including_keys_and_empty_arrays(tmp_path):
     state = _state()
     _save(tmp_path / "checkpoints", state)
-    agent, restored, meta = ckpt.restore(tmp_path, *_abstract(state))
+    restored, meta = ckpt.restore(tmp_path, _abstract(state))
     assert meta["epoch"] == 1 and meta["config"] == {"a": 1}
-    np.testing.assert_array_equal(agent["w"], state["params"]["w"])
     for a, b in zip(
         jax.tree.leaves(ckpt.to_raw(restored)), jax.tree.leaves(ckpt.to_raw(state)), strict=True
     ):
@@ -65,8 +65,8 @@ def test_latest_checkpoint_is_restored(tmp_path):
     for epoch in (0, 5, 10):
         s = _state()
         s["step"] = jnp.int32(epoch)
-        ckpt.save(mngr, epoch, s["params"], s, {"seeds": [0]})
-    _, restored, meta = ckpt.restore(tmp_path, *_abstract(_state()))
+        ckpt.save(mngr, epoch, s, {"seeds": [0]})
+    restored, meta = ckpt.restore(tmp_path, _abstract(_state()))
     assert meta["epoch"] == 10 and int(restored["step"]) == 10
 
 
@@ -81,7 +81,7 @@ def test_missing_checkpoint_says_so(tmp_path):
 def test_mismatched_shapes_are_named(tmp_path):
     _save(tmp_path / "checkpoints", _state(width=3))
     with pytest.raises(ckpt.CheckpointError, match=r"w.*shape \(2, 3\).*\(2, 4\)"):
-        ckpt.restore(tmp_path, *_abstract(_state(width=4)))
+        ckpt.restore(tmp_path, _abstract(_state(width=4)))
 
 
 def test_partial_and_corrupt_checkpoints_fail_clearly(tmp_path):
@@ -90,29 +90,28 @@ def test_partial_and_corrupt_checkpoints_fail_clearly(tmp_path):
     _save(root, state)
     shutil.rmtree(root / "1" / "state")  # an item lost
     with pytest.raises(ckpt.CheckpointError, match="state"):
-        ckpt.restore(tmp_path, *_abstract(state))
+        ckpt.restore(tmp_path, _abstract(state))
     shutil.rmtree(root)
     _save(root, state)
-    for f in (root / "1" / "agent").rglob("*"):  # the array data overwritten with garbage
+    for f in (root / "1" / "state").rglob("*"):  # the array data overwritten with garbage
         if f.is_file() and f.stat().st_size > 0 and "metadata" not in f.name:
             f.write_bytes(b"\x00garbage" * 4)
     with pytest.raises(ckpt.CheckpointError):
-        ckpt.restore(tmp_path, *_abstract(state))
+        ckpt.restore(tmp_path, _abstract(state))
 
 
-def test_other_format_versions_are_refused(tmp_path):
+@pytest.mark.parametrize("version", [1, 99])  # 1: agent and state as two items (before 2)
+def test_other_format_versions_are_refused(tmp_path, version):
     mngr = ckpt.manager(tmp_path / "checkpoints")
-    s = _state()
     mngr.save(
         0,
         args=ocp.args.Composite(
-            agent=ocp.args.StandardSave(ckpt.to_raw(s["params"])),
-            state=ocp.args.StandardSave(ckpt.to_raw(s)),
-            meta=ocp.args.JsonSave({"format_version": 99}),
+            state=ocp.args.PyTreeSave(ckpt.to_raw(_state())),
+            meta=ocp.args.JsonSave({"format_version": version}),
         ),
     )
     mngr.wait_until_finished()
-    with pytest.raises(ckpt.CheckpointError, match="format 99"):
+    with pytest.raises(ckpt.CheckpointError, match=f"format {version}.*reads format 2"):
         ckpt.read_meta(tmp_path)
 
 
@@ -121,8 +120,8 @@ def test_a_step_directory_names_its_step(tmp_path):
     for epoch in (0, 5):
         s = _state()
         s["step"] = jnp.int32(epoch)
-        ckpt.save(mngr, epoch, s["params"], s, {"seeds": [0]})
-    _, restored, meta = ckpt.restore(tmp_path / "checkpoints" / "0", *_abstract(_state()))
+        ckpt.save(mngr, epoch, s, {"seeds": [0]})
+    restored, meta = ckpt.restore(tmp_path / "checkpoints" / "0", _abstract(_state()))
     assert meta["epoch"] == 0 and int(restored["step"]) == 0
     assert ckpt.read_meta(tmp_path / "checkpoints" / "5")["epoch"] == 5
     assert ckpt.read_meta(tmp_path)["epoch"] == 5
@@ -141,7 +140,7 @@ class _AnswersShape:
 
 def _assert_round_trip(tmp_path, state):
     _save(tmp_path / "checkpoints", state)
-    _, restored, _ = ckpt.restore(tmp_path, *_abstract(state))
+    restored, _ = ckpt.restore(tmp_path, _abstract(state))
     assert jax.tree.structure(restored) == jax.tree.structure(state)
     for a, b in zip(
         jax.tree.leaves(ckpt.to_raw(restored)), jax.tree.leaves(ckpt.to_raw(state)), strict=True
@@ -177,7 +176,7 @@ def policy():
     cfg = config_lib.load_config(None, SMALL)
     spec = WindowInsertionEnv(cfg.env).observation_spec()
     example = {k: jnp.zeros((1, *shape), dtype) for k, (shape, dtype) in spec.items()}
-    cls = ckpt.agent_class(cfg.method["agent"])
+    cls = AGENTS[cfg.method["agent"]]
     agent = jax.jit(lambda key: cls.create(key, example, ACTION_DIM, cfg.agent))(jax.random.key(3))
     return cfg, agent, example
 
@@ -231,7 +230,7 @@ def test_every_agent_kind_keeps_what_it_acts_with(overrides, kept, tmp_path):
     cfg = config_lib.load_config(None, overrides)
     spec = WindowInsertionEnv(cfg.env).observation_spec()
     example = {k: jnp.zeros((1, *shape), dtype) for k, (shape, dtype) in spec.items()}
-    cls = ckpt.agent_class(cfg.method["agent"])
+    cls = AGENTS[cfg.method["agent"]]
     agent = jax.jit(lambda key: cls.create(key, example, ACTION_DIM, cfg.agent))(jax.random.key(3))
     d = ckpt.save_policy(tmp_path / "p", cfg, agent)
     saved = ocp.StandardCheckpointer().metadata(d / ckpt.POLICY_AGENT)
@@ -294,9 +293,13 @@ def test_policy_load_names_the_missing_corrupt_or_mismatched_file(policy, tmp_pa
     refused(r"unreadable|could not be restored|non-finite", agent_dir)
 
 
-def test_agent_classes_are_the_trainers():
-    from iil_jax import train
-
-    for kind, cls in train.AGENTS.items():
-        assert ckpt.agent_class(kind) is cls
-    assert {m["agent"] for m in config_lib.METHODS.values()} <= set(train.AGENTS)
+def test_every_method_has_one_registered_agent_with_the_trainers_interface():
+    assert {m["agent"] for m in config_lib.METHODS.values()} == set(AGENTS) == set(AGENT_CONFIGS)
+    for method in config_lib.METHODS:
+        cfg = config_lib.load_config(f"configs/{method}.yaml")
+        cls = AGENTS[cfg.method["agent"]]
+        assert isinstance(cfg.agent, AGENT_CONFIGS[cfg.method["agent"]])
+        for name in ("horizon", "discount", "batch_size"):  # what the trainer reads
+            assert getattr(cfg.agent, name) > 0, (method, name)
+        for name in ("create", "pretrain", "update", "sample_actions", "acting_paths"):
+            assert hasattr(cls, name), (method, name)

@@ -2,16 +2,16 @@
 policies, the video's third-person view, and exit 2 with the reason for checkpoints it cannot use.
 
 The checkpoints are built without training (nothing here judges a policy's quality): a freshly
-created agent of the tiny test config, saved the way `train.run` saves, with a state item of the
-right structure filled with zeros (evaluation restores only the agent). So the whole file
-compiles one MJX program, the evaluation loop, shared by every fast test; the video and the
-comparison with the trainer's own evaluation compile more and are marked slow.
+created agent of the tiny test config, saved the way `training.loop.run` saves, as the agent of
+a `TrainState` whose buffers and collector are small stand-ins (evaluation restores only the
+agent). So the whole file compiles one MJX program, the evaluation loop, shared by every fast
+test; the video and the comparison with the trainer's own evaluation compile more and are
+marked slow.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import sys
 import time
@@ -21,25 +21,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from iil_jax import checkpoint, evaluate, evaluation, train
+from iil_jax import checkpoint, evaluate, train
 from iil_jax import config as config_lib
+from iil_jax.agents import AGENTS
 from iil_jax.envs import ACTION_DIM, scene, viewer
 from iil_jax.installer.predicates import HAZARDS
+from iil_jax.training import evaluator, loop, phases
 
 from .test_train import TINY
 
 EPISODES = 2  # the tiny config's eval_episodes: the program the trainer compiles is the same size
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _trace_each_config_once():
-    """`restore_agent` traces the whole initial training state (`train.abstract_train_state`,
-    ~15 s per config on 2 CPU cores, 3x that vmapped over seeds) on every call; it is a pure
-    function of (config, seeds), so this module's many CLI calls share one trace per config."""
-    with pytest.MonkeyPatch.context() as mp:
-        cached = functools.lru_cache(maxsize=None)(train.abstract_train_state)
-        mp.setattr(train, "abstract_train_state", cached)
-        yield
 
 
 def _zeros(abstract):
@@ -56,14 +47,22 @@ def _zeros(abstract):
 
 def _save_run(run_dir, cfg, seeds, meta_config=None):
     """A run directory holding checkpoint 0 of freshly created agents (one per seed)."""
-    abstract_agent, abstract_state = train.abstract_train_state(cfg, len(seeds))
-    obs = _zeros(abstract_state.collector.share.env.obs)
-    if len(seeds) > 1:
-        obs = jax.tree.map(lambda x: x[0], obs)
-    agent_cls = train.AGENTS[cfg.method["agent"]]
+    abstract_agent = checkpoint.abstract_policy(cfg, len(seeds))
+    spec = phases.protocol(cfg).env.observation_spec()
+    obs = {k: jnp.zeros((cfg.env.num_envs, *shape), dtype) for k, (shape, dtype) in spec.items()}
+    agent_cls = AGENTS[cfg.method["agent"]]
     agents = [agent_cls.create(jax.random.key(s), obs, ACTION_DIM, cfg.agent) for s in seeds]
     agent = agents[0] if len(seeds) == 1 else jax.tree.map(lambda *x: jnp.stack(x), *agents)
     jax.tree.map(lambda a, b: np.testing.assert_equal(a.shape, b.shape), agent, abstract_agent)
+    per_seed = lambda x: x if len(seeds) == 1 else jnp.stack([x] * len(seeds))
+    state = phases.TrainState(
+        agent=agent,
+        offline={"rows": per_seed(jnp.zeros((3, 2)))},
+        online=None,
+        collector={"queue": per_seed(jnp.zeros(2, jnp.int32))},
+        epoch=per_seed(jnp.zeros((), jnp.int32)),
+        key=loop.seed_keys(tuple(seeds)),
+    )
     meta = {
         "config": meta_config or config_lib.to_dict(cfg),
         "seeds": list(seeds),
@@ -71,7 +70,7 @@ def _save_run(run_dir, cfg, seeds, meta_config=None):
         "logger": {},
     }
     mngr = checkpoint.manager(run_dir / checkpoint.CHECKPOINT_DIR)
-    checkpoint.save(mngr, 0, agent, _zeros(abstract_state), meta)
+    checkpoint.save(mngr, 0, state, meta)
     return run_dir
 
 
@@ -108,7 +107,7 @@ def test_cli_writes_the_report_as_json(runs, tmp_path, capsys):
     (s,) = r["per_seed"]
     assert s["episodes"] == EPISODES
     assert s["successes"] + sum(s["failures"].values()) == EPISODES
-    assert set(s["failures"]) == set(evaluation.FAILURE_MODES)
+    assert set(s["failures"]) == set(evaluator.FAILURE_MODES)
     assert 0.0 <= s["success_ci95"][0] <= s["success_rate"] <= s["success_ci95"][1] <= 1.0
     assert set(s["time_to_seat_s"]) == {"mean", "median"}
     assert set(s["hazards"]) == set(HAZARDS)
@@ -390,9 +389,8 @@ def test_video_shows_each_episode_to_its_end(runs, tmp_path):
 def test_unpinned_episodes_equal_the_trainers_held_out_evaluation(runs):
     cfg = runs["config"]
     _, agent = checkpoint.restore_agent(runs["single"])
-    phases = train.make_train(cfg)
     key = jax.random.key(cfg.train.eval_seed)
-    theirs = jax.device_get(phases.evaluate(agent, key))
+    theirs = jax.device_get(loop.compile_phases(cfg).evaluate(agent, key))
     ours = jax.device_get(
         evaluate.make_evaluate(cfg, EPISODES)(agent, key, *evaluate.Condition().arrays())
     )

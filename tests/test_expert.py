@@ -13,7 +13,7 @@ import pytest
 from iil_jax.envs import BatchEnv, InitialCondition
 from iil_jax.installer import expert as E
 from iil_jax.installer import predicates as P
-from iil_jax.installer.predicates import HUMAN_AIM, InstallerConfig
+from iil_jax.installer.config import HUMAN_AIM, InstallerConfig
 from iil_jax.installer.rollouts import evaluate_expert, expert_rollout, init_carry
 from tests.test_sharing import KinematicBatchEnv
 
@@ -79,15 +79,23 @@ def test_human_aim_jams_then_recovers_and_seats(installer, act, jit_env):
 
 @pytest.fixture(scope="module")
 def wedged(installer, jit_env):
-    """Physically wedged states: 5 deg yawed panels pushed straight bind mid-depth."""
+    """Physically wedged states: 5 deg yawed panels pushed straight bind mid-depth. Each is the
+    first step on which the jamb pair carries the hazard's load (`wedge_force`): the contact
+    force chatters from step to step while the panel binds (15-65 N here), so a fixed push
+    count would sample it at a random phase of that chatter."""
     reset, step = jit_env
-    # 10 mm pushes: cross the staging gap, then six more bind the yawed panel in the jamb
-    pushes = round(installer.env.cfg.scene.staging_gap / 0.01) + 6
+    # 10 mm pushes: cross the staging gap, then a few more bind the yawed panel in the jamb
+    gap_pushes = round(installer.env.cfg.scene.staging_gap / 0.01)
     states = []
     for yaw in (5.0, -5.0):
         state = reset(jax.random.key(0), InitialCondition.make(rot_offset_deg=(0, 0, yaw)))
-        for _ in range(pushes):
+        for i in range(gap_pushes + 12):
             state = step(state, STRAIGHT)
+            force = installer.observe(state).surface_force
+            if i > gap_pushes and float(force[P.LEFT] + force[P.RIGHT]) > installer.cfg.wedge_force:
+                break
+        else:
+            pytest.fail(f"yaw {yaw} deg: the panel never loaded its jambs")
         states.append(state)
     return states
 
@@ -202,7 +210,7 @@ def test_slow_steady_progress_in_contact_is_not_a_stall(installer):
 
 def test_aim_errors_are_drawn_within_bounds(installer):
     cfg = dataclasses.replace(installer.cfg, **HUMAN_AIM)
-    c = P.cues_from_state_obs(jnp.zeros(41))
+    c = P.cues_from_privileged(jnp.zeros(41))
     mems = jax.vmap(lambda k: E.init_memory(cfg, installer.geom, c, k))(
         jax.random.split(jax.random.key(0), 512)
     )

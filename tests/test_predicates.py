@@ -13,7 +13,8 @@ import pytest
 from iil_jax.envs import PRIVILEGED_DIM, InitialCondition
 from iil_jax.envs.osc import quat_conj, quat_mul, quat_to_rotvec
 from iil_jax.installer import predicates as P
-from iil_jax.installer.predicates import Cues, InstallerConfig
+from iil_jax.installer.config import InstallerConfig
+from iil_jax.installer.predicates import Cues
 
 CFG = InstallerConfig()
 STAGING_X = -0.09  # panel centre x error 30 mm before the buck face, approaching (60 mm jamb)

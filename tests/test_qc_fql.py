@@ -238,7 +238,6 @@ def test_pretrain_leaves_the_critic_alone(buffer_and_history):
         jax.tree.leaves(trained.params["flow"])[0], jax.tree.leaves(agent.params["flow"])[0]
     )
     assert set(info) >= {"actor/flow_loss", "actor/distill_loss", "actor/loss"}
-    assert trained.bc_update.__func__ is QCFQLAgent.pretrain
 
 
 @pytest.mark.slow  # ~30 s on 2 CPU cores: three conv encoders to compile, forward and backward

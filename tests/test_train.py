@@ -12,9 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from iil_jax import checkpoint, evaluation, train
+from iil_jax import checkpoint, train
 from iil_jax import config as config_lib
 from iil_jax.outputs import RunLogger
+from iil_jax.training import evaluator, loop
 
 TINY = [
     "train.num_demos=2",
@@ -94,25 +95,17 @@ def test_bad_seeds_and_resumes_are_rejected(tmp_path, capsys):
 def test_a_seed_sweep_traces_every_phase_with_the_arguments_run_passes():
     """The vmapped phases of `--seeds` (traced, not compiled: the slow test below runs them)."""
     cfg = _tiny_config(None)
-    phases = train.make_train(cfg, 2)
-    key_init, key_demo, key_train = train._split(train.seed_keys((0, 1)), 3)
-    agent, online, collector = jax.eval_shape(phases.init, key_init)
-    offline, stats = jax.eval_shape(phases.stage_one, key_demo)
-    agent, _ = jax.eval_shape(
-        lambda a, k: phases.update(a, offline, online, k, 2, True, False), agent, key_train
+    ph = loop.compile_phases(cfg, 2)
+    state, stats = jax.eval_shape(ph.init, loop.seed_keys((0, 1)))
+    state, _ = jax.eval_shape(lambda s: ph.update(s, 2, "bc"), state)
+    state, out = jax.eval_shape(
+        lambda s, on: ph.collect(s, 3, on, jnp.asarray(2)), state, jnp.asarray(True)
     )
-    online, collector, out = jax.eval_shape(
-        lambda a, k, on: phases.collect(a, online, collector, k, 3, on, jnp.asarray(2)),
-        agent,
-        key_train,
-        jnp.asarray(True),
-    )
-    agent, _ = jax.eval_shape(
-        lambda a, k: phases.update(a, offline, online, k, 2, False, True), agent, key_train
-    )
-    result = jax.eval_shape(phases.evaluate, agent, jax.random.key(0))
+    state, _ = jax.eval_shape(lambda s: ph.update(s, 2, "critic"), state)
+    result = jax.eval_shape(ph.evaluate, state.agent, jax.random.key(0))
     for leaves in (stats, out, result):
         assert all(x.shape[:1] == (2,) for x in jax.tree.leaves(leaves))  # one row per seed
+    assert state.epoch.shape == (2,)  # the counters, keys and buffers are per seed too
 
 
 def _rows(run_dir):
@@ -162,7 +155,7 @@ def test_a_killed_and_resumed_run_equals_an_uninterrupted_one(tmp_path, monkeypa
     for d in (whole, killed, paused):
         d.mkdir()
     logger = RunLogger(whole, quiet=True)
-    final_whole = train.run(cfg, logger)
+    final_whole = loop.run(cfg, logger)
     logger.close()
 
     save = checkpoint.save
@@ -175,7 +168,7 @@ def test_a_killed_and_resumed_run_equals_an_uninterrupted_one(tmp_path, monkeypa
     monkeypatch.setattr(checkpoint, "save", save_then_die)
     logger = RunLogger(killed, quiet=True)
     with pytest.raises(KeyboardInterrupt):
-        train.run(cfg, logger)
+        loop.run(cfg, logger)
     logger.close()
     monkeypatch.undo()
     # the killed process also logged nothing past its checkpoint here; a real kill may have:
@@ -183,7 +176,7 @@ def test_a_killed_and_resumed_run_equals_an_uninterrupted_one(tmp_path, monkeypa
     with (killed / "metrics.jsonl").open("a") as f:
         f.write(json.dumps({"step": 999, "stage": "online", "seed": 0}) + "\n")
     logger = RunLogger(killed, quiet=True, resume=True)
-    final_resumed = train.run(cfg, logger, resume=True)
+    final_resumed = loop.run(cfg, logger, resume=True)
     logger.close()
     assert final_resumed == [{**final_whole[0], "time/eval_s": final_resumed[0]["time/eval_s"]}]
     _assert_rows_equal(_rows(whole), _rows(killed))
@@ -199,13 +192,13 @@ def test_a_killed_and_resumed_run_equals_an_uninterrupted_one(tmp_path, monkeypa
     # without a final evaluation; resuming it twice more finishes the same run
     for resume in (False, True):
         logger = RunLogger(paused, quiet=True, resume=resume)
-        assert train.run(cfg, logger, resume=resume, walltime_s=1e-9) is None
+        assert loop.run(cfg, logger, resume=resume, walltime_s=1e-9) is None
         logger.close()
     saved = [d.name for d in (paused / checkpoint.CHECKPOINT_DIR).iterdir()]
     assert max(int(n) for n in saved if n.isdigit()) == 2
     assert "final" not in {r["stage"] for r in _rows(paused)}
     logger = RunLogger(paused, quiet=True, resume=True)
-    final_paused = train.run(cfg, logger, resume=True)
+    final_paused = loop.run(cfg, logger, resume=True)
     logger.close()
     assert final_paused == [{**final_whole[0], "time/eval_s": final_paused[0]["time/eval_s"]}]
     _assert_rows_equal(_rows(whole), _rows(paused))
@@ -217,7 +210,7 @@ def test_two_vmapped_seeds_equal_the_seeds_run_one_by_one(tmp_path):
     sweep = tmp_path / "sweep"
     sweep.mkdir()
     logger = RunLogger(sweep, quiet=True)
-    finals = train.run(cfg, logger, seeds=(0, 1))
+    finals = loop.run(cfg, logger, seeds=(0, 1))
     logger.close()
     swept = _rows(sweep)
     by_seed = [[r for r in swept if r["seed"] == seed] for seed in (0, 1)]
@@ -228,7 +221,7 @@ def test_two_vmapped_seeds_equal_the_seeds_run_one_by_one(tmp_path):
         d = tmp_path / f"seed{seed}"
         d.mkdir()
         logger = RunLogger(d, quiet=True)
-        (single,) = train.run(cfg, logger, seeds=(seed,))
+        (single,) = loop.run(cfg, logger, seeds=(seed,))
         logger.close()
         # vmapped XLA kernels may round differently from unbatched ones, and contact-rich
         # physics amplifies that a little over a short run. The learner's metrics are batch
@@ -280,7 +273,7 @@ def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method
     final = json.loads((run_dir / "final_eval.json").read_text())
     assert 0.0 <= final["eval/success_rate"] <= 1.0
     assert (
-        sum(final[f"eval/failure/{m}"] for m in evaluation.FAILURE_MODES)
+        sum(final[f"eval/failure/{m}"] for m in evaluator.FAILURE_MODES)
         + round(final["eval/success_rate"] * final["eval/episodes"])
         == final["eval/episodes"]
     )
@@ -309,8 +302,8 @@ def test_stage_two_lasts_warmup_steps_rounded_to_whole_control_steps():
             [f"env.num_envs={num_envs}", f"train.warmup_steps={warmup_steps}",
              f"train.steps_per_epoch={steps_per_epoch}", "train.online_steps=1"],
         )  # fmt: skip
-        warm, online = train.epochs_of(cfg)
-        return [train.epoch_control_steps(cfg, e) for e in range(1, warm + online + 1)]
+        warm, online = loop.epochs_of(cfg)
+        return [loop.epoch_control_steps(cfg, e) for e in range(1, warm + online + 1)]
 
     # 2,000 env steps at 1,024 worlds: 2 control steps (2,048 env steps), then one online epoch
     assert of(1024, 2000) == [2, 20]
@@ -334,9 +327,9 @@ def test_a_resume_given_a_checkpoint_path_continues_in_its_run_directory(
     mngr = checkpoint.manager(run_dir / checkpoint.CHECKPOINT_DIR)
     meta = {"config": config_lib.to_dict(cfg), "seeds": [0], "env_steps": 0}
     for epoch in (1, 2):
-        checkpoint.save(mngr, epoch, {"w": jnp.zeros(2)}, {"s": jnp.ones(1)}, meta)
+        checkpoint.save(mngr, epoch, {"w": jnp.zeros(2)}, meta)
     seen = []
-    monkeypatch.setattr(train, "run", lambda cfg, logger, *a, **k: seen.append(logger.run_dir))
+    monkeypatch.setattr(loop, "run", lambda cfg, logger, *a, **k: seen.append(logger.run_dir))
     ckpts = run_dir / checkpoint.CHECKPOINT_DIR
     for path in (run_dir, ckpts, ckpts / "2"):
         assert train.main(["--resume", str(path), "--no-compile-cache"]) == train.EXIT_RESUME
@@ -353,7 +346,7 @@ def test_a_walltime_stop_exits_with_the_resume_status(tmp_path, monkeypatch):
         seen["walltime_s"] = walltime_s
         return None  # what run() returns when it stopped at the walltime
 
-    monkeypatch.setattr(train, "run", stopped_run)
+    monkeypatch.setattr(loop, "run", stopped_run)
     argv = ["--no-compile-cache", "--walltime-min", "2", "--set", f"train.run_dir={tmp_path}"]
     assert train.main(argv) == train.EXIT_RESUME
     assert 100 < seen["walltime_s"] <= 120  # counted from the process start
@@ -361,3 +354,75 @@ def test_a_walltime_stop_exits_with_the_resume_status(tmp_path, monkeypatch):
     assert not (run_dir / "final_eval.json").exists()
     with pytest.raises(SystemExit):  # argparse's error for a negative limit
         train.main(["--walltime-min", "-1"])
+
+
+def _recorded_set(path, spec, lengths, successes, extra_mode=True):
+    """A demo set in the on-disk format with the env's observation keys (plus one it lacks)."""
+    from iil_jax.data import demos as demo_format
+
+    rng = np.random.default_rng(0)
+    if extra_mode:
+        spec = {**spec, "unused": ((3,), np.float32)}
+    episodes = []
+    for n, ok in zip(lengths, successes, strict=True):
+        last = np.arange(n) == n - 1
+        episodes.append(
+            demo_format.Episode(
+                obs={k: rng.normal(size=(n, *s)).astype(d) for k, (s, d) in spec.items()},
+                final_obs={k: rng.normal(size=s).astype(d) for k, (s, d) in spec.items()},
+                action=rng.uniform(-1, 1, (n, 7)).astype(np.float32),
+                reward=(last & ok).astype(np.float32),
+                terminated=last & ok,
+                truncated=last & (not ok),
+                intervened=np.zeros(n, bool),
+            )
+        )
+    return demo_format.save(path, episodes, {"note": "test"}, source="human"), episodes
+
+
+def test_a_recorded_demo_set_is_stage_ones_data(tmp_path, capsys):
+    """`train.demos_path`: the first num_demos episodes of a recorded set (a person's, or
+    `python -m iil_jax.demos`') fill the offline buffer instead of the demonstrator's."""
+    from iil_jax.training import phases
+
+    base = config_lib.load_config(None, TINY)
+    spec = phases.protocol(base).env.observation_spec()
+    path, episodes = _recorded_set(tmp_path / "demos", spec, (4, 3, 5), (True, False, True))
+    cfg = config_lib.load_config(None, [*TINY, f"train.demos_path={path}", "train.num_demos=2"])
+    offline, stats = loop.recorded_demos(cfg)
+    assert {k: int(v) for k, v in stats.items()} == {
+        "train/demo_episodes_seated": 1,
+        "train/demo_episodes": 2,
+        "train/demo_transitions": 7,
+    }
+    assert set(offline.data["obs"]) == set(spec)  # the env's keys: as the online buffer's
+    np.testing.assert_array_equal(
+        offline.data["action"][:7, 0], np.concatenate([e.action for e in episodes[:2]])
+    )
+    too_many = config_lib.load_config(
+        None, [*TINY, f"train.demos_path={path}", "train.num_demos=4"]
+    )
+    with pytest.raises(config_lib.ConfigError, match=r"train\.demos_path.*3 episodes.*asks for 4"):
+        loop.recorded_demos(too_many)
+    argv = ["--no-compile-cache", "--set", f"train.demos_path={tmp_path / 'none'}"]
+    assert train.main([*argv, f"train.run_dir={tmp_path / 'runs'}"]) == 2
+    assert "train.demos_path" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()  # refused before any output
+
+
+@pytest.mark.slow  # ~5 min on 2 CPU cores: records with the demos CLI, then trains on them
+def test_demos_recorded_by_the_cli_train_a_run(tmp_path):
+    from iil_jax import demos as demos_cli
+
+    out = tmp_path / "demos"
+    argv = ["--num", "2", "--num-envs", "2", "--steps", "60", "--out", str(out)]
+    assert demos_cli.main(argv) == 0
+    run_dir = run_main(
+        str(train.DEFAULT_CONFIG),
+        [*TINY, "train.online_steps=0", f"train.demos_path={out}"],
+        tmp_path / "runs",
+    )
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    (demos,) = [r for r in rows if r["stage"] == "demos"]
+    assert demos["train/demo_episodes"] == 2 and demos["train/demo_episodes_seated"] == 2
+    assert any(r["stage"] == "bc" for r in rows)

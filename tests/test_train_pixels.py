@@ -85,9 +85,10 @@ def test_tiny_pixel_run_of_the_full_method_writes_every_output(tmp_path):
 def test_seed_sweeps_render_without_culling():
     """Under a vmapped seed axis the renderer's batch-wide cond would run both sides, so a
     pixel sweep draws every geom (the images are the same either way)."""
-    from iil_jax import train
+    from iil_jax.training import loop
 
     cfg = config_lib.load_config("configs/qc_fql_pixels.yaml", ["env.num_envs=2"])
-    one, two = train.make_train(cfg, 1).env.renderer, train.make_train(cfg, 2).env.renderer
+    one = loop.compile_phases(cfg, 1).protocol.env.renderer
+    two = loop.compile_phases(cfg, 2).protocol.env.renderer
     assert any(ids.size for ids in one.culled)
     assert not any(ids.size for ids in two.culled)

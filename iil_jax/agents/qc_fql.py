@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from iil_jax.agents.base import ActorCritic
 from iil_jax.agents.networks import (
     Critic,
     EncoderConfig,
@@ -36,7 +37,6 @@ from iil_jax.agents.networks import (
     critic_weight,
     discounted_returns,
     get_activation,
-    make_optimizer,
     masked_mean,
     polyak,
 )
@@ -104,19 +104,11 @@ def _batch_size(obs: Any) -> int:
     return jax.tree.leaves(obs)[0].shape[0]
 
 
-class QCFQLAgent(struct.PyTreeNode):
-    """QC-FQL learner state. ``params`` holds ``{'flow', 'actor', 'critic'}``."""
+class QCFQLAgent(ActorCritic):
+    """QC-FQL learner state. ``params`` holds ``{'flow', 'actor', 'critic'}``; the student
+    (``actor``) is what acts."""
 
-    rng: jax.Array
-    params: dict[str, Params]
-    target_critic: Params
-    opt_state: dict[str, optax.OptState]
-    step: jax.Array
     config: QCFQLConfig = struct.field(pytree_node=False)
-    act_dim: int = struct.field(pytree_node=False)
-
-    # what `sample_actions` reads: all a policy directory keeps (`checkpoint.save_policy`)
-    acting_paths = (("params", "actor"),)
 
     # ------------------------------------------------------------------------------ networks
     @property
@@ -144,10 +136,6 @@ class QCFQLAgent(struct.PyTreeNode):
         return Critic(
             c.critic_hidden_dims, c.num_critics, c.activation, c.critic_layer_norm, c.encoder
         )
-
-    @property
-    def tx(self) -> optax.GradientTransformation:
-        return make_optimizer(self.config.learning_rate, self.config.grad_clip_norm)
 
     @classmethod
     def create(
@@ -336,15 +324,6 @@ class QCFQLAgent(struct.PyTreeNode):
         return terms, info
 
     # ------------------------------------------------------------------------------ updates
-    def _apply_grads(
-        self, grads: dict[str, Params], names: tuple[str, ...]
-    ) -> tuple[dict[str, Params], dict[str, optax.OptState]]:
-        params, opt_state = dict(self.params), dict(self.opt_state)
-        for name in names:
-            updates, opt_state[name] = self.tx.update(grads[name], opt_state[name], params[name])
-            params[name] = optax.apply_updates(params[name], updates)
-        return params, opt_state
-
     def update(
         self, batch: Batch, critic_only: bool = False
     ) -> tuple[QCFQLAgent, dict[str, jax.Array]]:
@@ -362,7 +341,7 @@ class QCFQLAgent(struct.PyTreeNode):
 
         grads, info = jax.grad(total_loss, has_aux=True)(self.params)
         names = ("critic",) if critic_only else ("critic", "flow", "actor")
-        params, opt_state = self._apply_grads(grads, names)
+        params, opt_state = self.apply_gradients(grads, names)
         info["critic/grad_norm"] = optax.tree.norm(grads["critic"])
         info["actor/grad_norm"] = optax.tree.norm(grads["actor"])
         info["actor/flow_grad_norm"] = optax.tree.norm(grads["flow"])
@@ -388,11 +367,9 @@ class QCFQLAgent(struct.PyTreeNode):
 
         policy = {"flow": self.params["flow"], "actor": self.params["actor"]}
         grads, info = jax.grad(bc_loss, has_aux=True)(policy)
-        params, opt_state = self._apply_grads(grads, ("flow", "actor"))
+        params, opt_state = self.apply_gradients(grads, ("flow", "actor"))
         info["actor/loss"] = info["actor/flow_loss"] + info["actor/distill_loss"]
         info["actor/grad_norm"] = optax.tree.norm(grads["actor"])
         info["actor/flow_grad_norm"] = optax.tree.norm(grads["flow"])
         agent = self.replace(rng=rng, params=params, opt_state=opt_state, step=self.step + 1)
         return agent, info
-
-    bc_update = pretrain  # alias used by the Stage I driver

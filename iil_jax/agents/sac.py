@@ -16,13 +16,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
 
+from iil_jax.agents.base import ActorCritic
 from iil_jax.agents.networks import (
     Critic,
     EncoderConfig,
@@ -33,7 +34,6 @@ from iil_jax.agents.networks import (
     critic_weight,
     discounted_returns,
     get_activation,
-    make_optimizer,
     masked_mean,
     polyak,
 )
@@ -65,6 +65,7 @@ class SACConfig:
     log_std_max: float = 2.0
     augment_pad: int = 4  # pixels only: pad-and-random-crop shift; 0 = off
     encoder: EncoderConfig = dataclasses.field(default_factory=EncoderConfig)  # pixel encoder
+    horizon: ClassVar[int] = 1  # one action per step: HIL-SERL's SAC does not chunk
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first impossible field."""
@@ -113,19 +114,10 @@ def _batch_size(obs: Any) -> int:
     return jax.tree.leaves(obs)[0].shape[0]
 
 
-class SACAgent(struct.PyTreeNode):
+class SACAgent(ActorCritic):
     """SAC learner state. ``params`` holds ``{'actor', 'critic', 'temperature'}``."""
 
-    rng: jax.Array
-    params: dict[str, Params]
-    target_critic: Params
-    opt_state: dict[str, optax.OptState]
-    step: jax.Array
     config: SACConfig = struct.field(pytree_node=False)
-    act_dim: int = struct.field(pytree_node=False)
-
-    # what `sample_actions` reads: all a policy directory keeps (`checkpoint.save_policy`)
-    acting_paths = (("params", "actor"),)
 
     @property
     def actor_net(self) -> GaussianPolicy:
@@ -139,10 +131,6 @@ class SACAgent(struct.PyTreeNode):
     def critic_net(self) -> Critic:
         c = self.config
         return Critic(c.hidden_dims, c.num_critics, c.activation, c.layer_norm, c.encoder)
-
-    @property
-    def tx(self) -> optax.GradientTransformation:
-        return make_optimizer(self.config.learning_rate, self.config.grad_clip_norm)
 
     @property
     def target_entropy(self) -> float:

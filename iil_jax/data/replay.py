@@ -47,6 +47,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from iil_jax.pytree import where_worlds
+
 Transition = dict[str, Any]
 Batch = dict[str, Any]
 
@@ -363,13 +365,6 @@ def sample_flagged(
     return batch, count
 
 
-def _select_rows(pick: jax.Array, a: Batch, b: Batch) -> Batch:
-    """Row-wise ``where(pick, a, b)`` over two batches of the same structure."""
-    return jax.tree.map(
-        lambda x, y: jnp.where(pick.reshape((-1,) + (1,) * (x.ndim - 1)), x, y), a, b
-    )
-
-
 def sample_mixed(
     offline: ReplayBuffer,
     online: ReplayBuffer,
@@ -398,6 +393,6 @@ def sample_mixed(
         demos = offline.size * offline.num_envs
         p = count / jnp.maximum(count + demos, 1)
         pick = jax.random.uniform(key_pick, (n_offline,)) < p
-        part_offline = _select_rows(pick, takeovers, part_offline)
+        part_offline = where_worlds(pick, takeovers, part_offline)
     part_online = sample_chunks(online, key_online, batch_size - n_offline, horizon, gamma)
     return jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=0), part_offline, part_online)

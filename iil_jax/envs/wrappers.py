@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from iil_jax.envs.window_insertion import InitialCondition, State, WindowInsertionEnv
+from iil_jax.pytree import where_worlds
 
 
 def resolve_batch_mode(batch_mode: str) -> str:
@@ -102,13 +103,7 @@ class BatchEnv:
         nxt = jax.vmap(lambda s, a: self._step_world(s, a, images))(state, action)
         fresh = jax.vmap(lambda s: self._fresh(s, images))(nxt)
         done = nxt.done > 0
-
-        def select(a, b):
-            if a.ndim == 0 or a.shape[0] != self.num_envs:  # Warp's shared buffers: scratch
-                return b
-            return jnp.where(done.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
-
-        out = self._render(jax.tree.map(select, fresh, nxt))
+        out = self._render(where_worlds(done, fresh, nxt))
         if not self._batch_images:
             return out
         frames = {c: out.obs[c] for c in self.env.renderer.cameras}

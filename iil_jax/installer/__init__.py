@@ -1,12 +1,14 @@
 """The scripted installer (paper Sec. 3.2): an expert policy with privileged state, the takeover
 predicates it watches, and the control-sharing wrapper that lets it take over from the agent.
 
-    predicates.py  cues (what the installer sees), the five predicates, hazards, InstallerConfig
+    config.py      InstallerConfig (every threshold) and HUMAN_AIM
+    predicates.py  cues (what the installer sees), the five predicates, hazards
     expert.py      the expert: align, insert, seat; retract, pivot left/right, wiggle
     rollouts.py    batched expert rollouts (demonstrations) and evaluation, one program each
     sharing.py     ControlSharing over a BatchEnv, and the action-chunk queue
 """
 
+from iil_jax.installer.config import HUMAN_AIM, InstallerConfig
 from iil_jax.installer.expert import (
     PHASES,
     ExpertMemory,
@@ -15,14 +17,7 @@ from iil_jax.installer.expert import (
     expert_policy,
     init_expert,
 )
-from iil_jax.installer.predicates import (
-    HAZARDS,
-    HUMAN_AIM,
-    PREDICATES,
-    Cues,
-    InstallerConfig,
-    WatchMemory,
-)
+from iil_jax.installer.predicates import HAZARDS, PREDICATES, Cues, WatchMemory
 from iil_jax.installer.rollouts import evaluate_expert, expert_rollout, init_carry
 from iil_jax.installer.sharing import ChunkQueue, ControlSharing, SharingState, next_chunk_action
 

@@ -35,7 +35,8 @@ from flax import struct
 
 from iil_jax.envs.window_insertion import State, WindowInsertionEnv
 from iil_jax.installer import predicates as P
-from iil_jax.installer.predicates import Cues, Geometry, InstallerConfig
+from iil_jax.installer.config import InstallerConfig
+from iil_jax.installer.predicates import Cues, Geometry
 
 PHASES = ("align", "insert", "seat", "retract", "pivot", "wiggle")
 ALIGN, INSERT, SEAT, RETRACT, PIVOT, WIGGLE = range(len(PHASES))

@@ -39,8 +39,9 @@ from iil_jax.envs.window_insertion import ACTION_DIM, State
 from iil_jax.envs.wrappers import BatchEnv
 from iil_jax.installer import expert as E
 from iil_jax.installer import predicates as P
-from iil_jax.installer.rollouts import tree_where
+from iil_jax.installer.config import InstallerConfig
 from iil_jax.installer.sharing import ChunkQueue, ControlSharing, next_chunk_action
+from iil_jax.pytree import where_worlds
 
 
 class Pilot(NamedTuple):
@@ -75,7 +76,7 @@ def expert_pilot(installer: E.Installer, action_noise: float = 0.0) -> Pilot:
         return action, mem
 
     def restart(mem, state, where, key):
-        return tree_where(where, init(key, state), mem)
+        return where_worlds(where, init(key, state), mem)
 
     return Pilot(init, act, restart)
 
@@ -157,7 +158,7 @@ def unaided_rollout(
 
 
 def replay_predicates(
-    cfg: P.InstallerConfig, geom: P.Geometry, cues: P.Cues, live: jax.Array
+    cfg: InstallerConfig, geom: P.Geometry, cues: P.Cues, live: jax.Array
 ) -> dict[str, jax.Array]:
     """Every predicate of `cfg` on recorded cues (leaves (T, B, ...)), as the watcher of
     `ControlSharing` would have evaluated them step by step: {name: (T, B) bool}, False where
@@ -274,7 +275,7 @@ def outcome_counts(rec: dict[str, Any]) -> dict[str, int]:
     }
 
 
-def with_overrides(cfg: P.InstallerConfig, overrides: dict[str, Any]) -> P.InstallerConfig:
+def with_overrides(cfg: InstallerConfig, overrides: dict[str, Any]) -> InstallerConfig:
     """`cfg` with some fields replaced, validated (for threshold sweeps)."""
     new = dataclasses.replace(cfg, **overrides)
     new.validate()

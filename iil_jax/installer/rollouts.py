@@ -29,6 +29,7 @@ from iil_jax.installer.expert import (
     expert_policy,
     init_memory,
 )
+from iil_jax.pytree import where_worlds
 
 
 def batched(batch_mode: str, fn: Callable, *args):
@@ -37,16 +38,6 @@ def batched(batch_mode: str, fn: Callable, *args):
     if resolve_batch_mode(batch_mode) == "vmap":
         return jax.vmap(fn)(*args)
     return jax.lax.map(lambda a: fn(*a), args)
-
-
-def tree_where(cond: jax.Array, a: Any, b: Any) -> Any:
-    """Per-world select between two batched pytrees; cond (B,)."""
-
-    def pick(x, y):
-        c = cond.reshape(cond.shape + (1,) * (x.ndim - cond.ndim))
-        return jnp.where(c, x, y)
-
-    return jax.tree.map(pick, a, b)
 
 
 def split_keys(keys: jax.Array, n: int) -> tuple[jax.Array, ...]:
@@ -113,7 +104,7 @@ def expert_step(
         "pivot_dir": memory.pivot_dir,
         "max_contact_force": nxt.metrics["env/max_contact_force"],
     }
-    memory = tree_where(ended, fresh, memory)
+    memory = where_worlds(ended, fresh, memory)
     return ExpertCarry(state=nxt, memory=memory, keys=keys), record
 
 
@@ -190,5 +181,4 @@ __all__ = [
     "expert_step",
     "init_carry",
     "split_keys",
-    "tree_where",
 ]

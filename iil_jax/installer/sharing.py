@@ -42,7 +42,8 @@ from iil_jax.envs.window_insertion import State
 from iil_jax.envs.wrappers import BatchEnv
 from iil_jax.installer import expert as E
 from iil_jax.installer import predicates as P
-from iil_jax.installer.rollouts import split_keys, tree_where
+from iil_jax.installer.rollouts import split_keys
+from iil_jax.pytree import where_worlds
 
 
 @struct.dataclass
@@ -131,7 +132,7 @@ class ControlSharing:
         forced = jax.vmap(lambda c, k, m: E.force_recovery(cfg, self.geom, c, k, m))(
             cues, keys, expert_mem
         )
-        expert_mem = tree_where(started, forced, expert_mem)
+        expert_mem = where_worlds(started, forced, expert_mem)
         # switching a world's sharing off ends its segment at once
         new_drives = ((drives & ~released) | started) & enabled
         first = jnp.argmax(stack, axis=-1).astype(jnp.int32)
@@ -191,7 +192,7 @@ class ControlSharing:
             lambda c, k, m, f: E.expert_policy(cfg, geom, c, k, m, allow_insert=f)
         )(cues, key_act, ss.expert, ss.inside_start)
         drives = ss.installer_drives
-        expert_mem = tree_where(drives, inst_mem, ss.expert)
+        expert_mem = where_worlds(drives, inst_mem, ss.expert)
         action = jnp.where(drives[:, None], inst_action, agent_action)
 
         nxt = self.batch_env.step(ss.env, action)
@@ -203,9 +204,9 @@ class ControlSharing:
         new_cues = P.observe(nxt)
         upd = jax.vmap(lambda w, c: P.update_memory(cfg, geom, w, c))(ss.watch, new_cues)
         fresh = jax.vmap(lambda c: P.init_memory(cfg, geom, c))(new_cues)
-        watch = tree_where(ended, fresh, upd)
+        watch = where_worlds(ended, fresh, upd)
         fresh_expert = jax.vmap(lambda c, k: E.init_memory(cfg, geom, c, k))(new_cues, key_init)
-        expert_mem = tree_where(ended, fresh_expert, expert_mem)
+        expert_mem = where_worlds(ended, fresh_expert, expert_mem)
 
         # episode accumulators (including this step), reported where the episode ended
         ep = ss.episode

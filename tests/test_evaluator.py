@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from iil_jax import evaluation as ev
+from iil_jax.training import evaluator as ev
 
 FULL = 0.06
 
@@ -51,7 +51,7 @@ def test_each_failure_mode_is_recognised():
         "dropped",
         "diverged",
     ]
-    row = ev.summarise(out, FULL, control_dt=0.1)
+    row = ev.eval_row(out, FULL, control_dt=0.1)
     assert row["eval/success_rate"] == 1 / 8 and row["eval/episodes"] == 8
     assert row["eval/failure/entry_wedging"] == 2
     assert sum(row[f"eval/failure/{m}"] for m in ev.FAILURE_MODES) == 7

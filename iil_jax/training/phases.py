@@ -1,0 +1,295 @@
+"""The protocol's phases as pure functions of one `TrainState` (paper Sec. 3.2).
+
+    init           agent, buffers, collector; Stage I's demonstrations into the offline buffer
+    update_block   n gradient steps: behaviour cloning (Stage I), critic warm-up (Stage II) or
+                   50/50 offline/online learning (Stage III)
+    collect_epoch  a scanned epoch of batched envs, the agent's chunks and the installer's
+                   takeovers, inserted into the online buffer (Stages II and III)
+
+Each takes the static `Protocol` (what a config builds: the env, the installer, shapes) and the
+state, and returns the new state with its metrics; `jit` wraps them in `loop.compile_phases`,
+vmapped over a leading seed axis for sweeps. Keys are derived from the state's own key and its
+epoch counter, so a resumed run draws exactly the keys the uninterrupted one would have.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from iil_jax import config as config_lib
+from iil_jax.agents import AGENTS
+from iil_jax.data import demos as demo_format
+from iil_jax.data import replay
+from iil_jax.envs import ACTION_DIM, BatchEnv, WindowInsertionEnv
+from iil_jax.installer import sharing
+from iil_jax.installer.config import HUMAN_AIM
+from iil_jax.installer.expert import Installer
+from iil_jax.installer.rollouts import expert_rollout, init_carry
+
+
+@struct.dataclass
+class Collector:
+    """What collection epochs carry: the control-sharing state (which holds the batched env
+    state) and each world's queue of open-loop action chunks."""
+
+    share: sharing.SharingState
+    queue: sharing.ChunkQueue
+
+
+@struct.dataclass
+class TrainState:
+    """Everything one seed's run is: what is jitted, vmapped over seeds and checkpointed.
+
+    `online` is None in a checkpoint saved without its buffer (``train.checkpoint_buffer``)."""
+
+    agent: Any
+    offline: replay.ReplayBuffer  # Stage I's demonstrations, fixed after init
+    online: replay.ReplayBuffer | None
+    collector: Collector
+    epoch: jax.Array  # int32: Stages II/III epochs collected so far (0 after Stage I)
+    key: jax.Array  # the seed's training key; each epoch's keys are folded from it
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Protocol:
+    """The static parts of a run, built once per config by `protocol`: the envs, the installer
+    that takes over, the Stage I demonstrator, and the shapes the phases need."""
+
+    cfg: config_lib.Config
+    env: WindowInsertionEnv
+    batch_env: BatchEnv  # the training worlds, cfg.env.num_envs
+    demo_env: BatchEnv  # Stage I's demo worlds (at most num_demos)
+    eval_env: BatchEnv  # held-out episodes, one per world
+    installer: Installer
+    demonstrator: Installer
+    control: sharing.ControlSharing
+    agent_cls: type
+    horizon: int  # steps per action chunk (1 for SAC)
+    discount: float
+    batch_size: int
+    demo_steps: int  # Stage I lockstep steps
+
+    @property
+    def num_envs(self) -> int:
+        return self.batch_env.num_envs
+
+    @property
+    def full_depth(self) -> float:
+        """Insertion depth of the seat (m)."""
+        return float(self.installer.geom.full_depth)
+
+
+@functools.lru_cache(maxsize=8)
+def protocol(cfg: config_lib.Config) -> Protocol:
+    """The `Protocol` of `cfg` (cached: the same config builds its model and envs once)."""
+    env = WindowInsertionEnv(cfg.env)
+    benv = BatchEnv(env)
+    installer = Installer.make(env, cfg.installer)
+    # Stage I's expert aims like a person unless told otherwise; takeovers use cfg.installer
+    demo_cfg = cfg.installer
+    if cfg.train.demo_aim == "human":
+        demo_cfg = dataclasses.replace(demo_cfg, **HUMAN_AIM)
+    # Stage I keeps num_demos episodes, as the paper's installer gives: a few demo worlds run
+    # long enough for each to finish its share (an episode lasts at most a horizon), and
+    # replay.from_episodes keeps their first episodes, not every restart after a seat
+    demo_env = BatchEnv(env, min(benv.num_envs, cfg.train.num_demos))
+    agent_cfg = cfg.agent
+    return Protocol(
+        cfg=cfg,
+        env=env,
+        batch_env=benv,
+        demo_env=demo_env,
+        eval_env=BatchEnv.sized(env, cfg.train.eval_episodes),
+        installer=installer,
+        demonstrator=Installer.make(env, demo_cfg),
+        control=sharing.ControlSharing(installer, benv),
+        agent_cls=AGENTS[cfg.method["agent"]],
+        horizon=agent_cfg.horizon,
+        discount=agent_cfg.discount,
+        batch_size=agent_cfg.batch_size,
+        demo_steps=math.ceil(cfg.train.num_demos / demo_env.num_envs) * cfg.env.horizon,
+    )
+
+
+def init(
+    p: Protocol, key: jax.Array, demos: tuple[replay.ReplayBuffer, dict] | None = None
+) -> tuple[TrainState, dict[str, jax.Array]]:
+    """One seed's state after Stage I's data: the agent as created, the demonstrations in the
+    offline buffer, an empty online buffer, the collector reset. Returns it with the demos'
+    statistics (`train/demo_*`). `demos` (`load_demonstrations`) is a recorded set to use
+    instead of recording the demonstrator's."""
+    key_init, key_demo, key_train = jax.random.split(key, 3)
+    key_share, key_agent = jax.random.split(key_init)
+    b = p.num_envs
+    # the installer watches from the start; it may take over only in Stage III epochs of
+    # methods with interventions (`collect_epoch`'s `share_on`)
+    share = p.control.reset(key_share, enabled=jnp.zeros((b,), bool))
+    agent = p.agent_cls.create(key_agent, share.env.obs, ACTION_DIM, p.cfg.agent)
+    offline, stats = _demonstrations(p, key_demo) if demos is None else demos
+    state = TrainState(
+        agent=agent,
+        offline=offline,
+        online=empty_online(p, share.env.obs),
+        collector=Collector(share=share, queue=sharing.ChunkQueue.empty(b, p.horizon)),
+        epoch=jnp.zeros((), jnp.int32),
+        key=key_train,
+    )
+    return state, stats
+
+
+def empty_online(p: Protocol, obs: Any) -> replay.ReplayBuffer:
+    """An empty online buffer for the training worlds' observations `obs` (leaves ``[B, ...]``)."""
+    b = p.num_envs
+    example = {
+        "obs": obs,
+        "action": jnp.zeros((b, ACTION_DIM)),
+        "reward": jnp.zeros(b),
+        "terminated": jnp.zeros(b, bool),
+        "truncated": jnp.zeros(b, bool),
+        "intervened": jnp.zeros(b, bool),
+        "next_obs": obs,
+    }
+    return replay.init(example, p.cfg.train.buffer_capacity)
+
+
+def _demonstrations(p: Protocol, key: jax.Array) -> tuple[replay.ReplayBuffer, dict]:
+    """Stage I data: the demonstrator alone for `demo_steps` lockstep steps -> offline buffer."""
+    carry = init_carry(p.demonstrator, p.demo_env, key)
+    _, rec = expert_rollout(p.demonstrator, p.demo_env, carry, p.demo_steps)
+    keys = ("obs", "action", "reward", "terminated", "truncated", "next_obs")
+    trans = {k: rec[k] for k in keys}
+    trans["intervened"] = jnp.zeros_like(rec["terminated"])  # demos are not takeovers
+    # a diverged demo world's last step is never bootstrapped from, as online
+    offline, keep = replay.from_episodes(trans, p.cfg.train.num_demos, ~rec["diverged"])
+    ended = keep & ((rec["terminated"] > 0) | (rec["truncated"] > 0))
+    stats = {
+        "train/demo_episodes_seated": jnp.sum(keep & (rec["success"] > 0)),
+        "train/demo_episodes": jnp.sum(ended),
+        "train/demo_transitions": offline.size,
+    }
+    return offline, stats
+
+
+@functools.lru_cache(maxsize=4)
+def load_demonstrations(p: Protocol) -> tuple[replay.ReplayBuffer, dict[str, jax.Array]]:
+    """Stage I data from the recorded set at ``train.demos_path``: its first ``num_demos``
+    episodes as the offline buffer, with the statistics `init` logs. Raises ConfigError naming
+    the key when the set is missing, malformed, too small or of another observation mode."""
+    tc = p.cfg.train
+    spec = p.env.observation_spec()
+    try:
+        demos = demo_format.load(tc.demos_path, spec)
+    except demo_format.DemoFormatError as e:
+        raise config_lib.ConfigError(f"train.demos_path: {e}") from e
+    if demos.num_episodes < tc.num_demos:
+        raise config_lib.ConfigError(
+            f"train.demos_path: {tc.demos_path} holds {demos.num_episodes} episodes, "
+            f"train.num_demos asks for {tc.num_demos}"
+        )
+    steps = int(demos.episode_start[tc.num_demos - 1] + demos.episode_length[tc.num_demos - 1])
+    trans = demos.to_transitions()
+    # the env's observation keys only: the offline and online halves of a batch must agree
+    for name in ("obs", "next_obs"):
+        trans[name] = {k: v for k, v in trans[name].items() if k in spec}
+    trans = jax.tree.map(lambda x: jnp.asarray(x[:steps]), trans)
+    offline, keep = replay.from_episodes(trans, tc.num_demos)
+    stats = {
+        "train/demo_episodes_seated": jnp.sum(keep & trans["terminated"] & (trans["reward"] > 0)),
+        "train/demo_episodes": jnp.sum(keep & (trans["terminated"] | trans["truncated"])),
+        "train/demo_transitions": offline.size,
+    }
+    return offline, stats
+
+
+def epoch_keys(state: TrainState) -> tuple[jax.Array, jax.Array]:
+    """(collection key, update key) of the state's current epoch."""
+    key_collect, key_update = jax.random.split(jax.random.fold_in(state.key, state.epoch))
+    return key_collect, key_update
+
+
+def collect_epoch(
+    p: Protocol, state: TrainState, steps: int, share_on: jax.Array, active: jax.Array
+) -> tuple[TrainState, dict[str, jax.Array]]:
+    """The next epoch's collection: `active` (<= `steps`) lockstep control steps of the agent's
+    chunks and the installer's takeovers, inserted into the online buffer. Records are
+    ``[steps, B]``; those past `active` are zeros.
+
+    `share_on` and `active` are traced (not static), so warm-up epochs (the last one cut short)
+    and online epochs share one program."""
+    state = state.replace(epoch=state.epoch + 1)
+    key, _ = epoch_keys(state)
+    agent, h = state.agent, p.horizon
+    share = state.collector.share
+    share = share.replace(enabled=jnp.broadcast_to(share_on, share.enabled.shape))
+
+    def body(carry, key):
+        buf, ss, queue = carry
+        fresh = agent.sample_actions(ss.env.obs, key).reshape(-1, h, ACTION_DIM)
+        # an interrupted chunk is dropped: the agent re-plans when control comes back
+        action, queue, _ = sharing.next_chunk_action(queue, fresh, ss.agent_must_replan)
+        ss, out = p.control.step(ss, action)
+        trans = out["transition"]
+        # the executed (installer's, where it drove) action is what is stored; a diverged step
+        # keeps its row but never serves as a TD target (its successor is invalid)
+        buf = replay.insert(buf, trans, next_valid=ss.env.info["diverged"] == 0)
+        rec = {
+            "done": out["done"],
+            "success": trans["terminated"] & (trans["reward"] > 0),
+            "reward": trans["reward"],
+            "intervened": trans["intervened"],
+            "diverged": ss.env.info["diverged"],
+            **out["metrics"],
+        }
+        if "env/render_full" in ss.env.metrics:  # pixels: 1 where culling could not apply
+            rec["env/render_full"] = ss.env.metrics["env/render_full"]
+        return (buf, ss, queue), rec
+
+    def maybe(carry, x):
+        i, key = x
+        # a real branch (skipped work) for one seed; a select under the seed vmap
+        skip = lambda c, k: (c, jax.tree.map(jnp.zeros_like, jax.eval_shape(body, c, k)[1]))
+        return jax.lax.cond(i < active, body, skip, carry, key)
+
+    xs = (jnp.arange(steps), jax.random.split(key, steps))
+    carry = (state.online, share, state.collector.queue)
+    (online, share, queue), records = jax.lax.scan(maybe, carry, xs)
+    return state.replace(online=online, collector=Collector(share=share, queue=queue)), records
+
+
+UPDATE_MODES = ("bc", "critic", "online")
+
+
+def update_block(
+    p: Protocol, state: TrainState, n: int, mode: str
+) -> tuple[TrainState, dict[str, jax.Array]]:
+    """`n` gradient steps; returns the mean of their metrics.
+
+    mode: "bc" (Stage I: behaviour cloning on the demonstrations), "critic" (Stage II's critic
+    warm-up, 50/50 batches, the policy frozen) or "online" (Stage III, 50/50 batches)."""
+    if mode not in UPDATE_MODES:
+        raise ValueError(f"mode={mode!r}; allowed: {', '.join(UPDATE_MODES)}")
+    h, gamma, batch_size = p.horizon, p.discount, p.batch_size
+    if mode == "bc":  # before any epoch: the training key's own second half
+        key = jax.random.split(state.key)[1]
+    else:
+        _, key = epoch_keys(state)
+
+    def body(agent, key):
+        if mode == "bc":
+            batch = replay.sample_chunks(state.offline, key, batch_size, h, gamma)
+            return agent.pretrain(batch)
+        batch = replay.sample_mixed(
+            state.offline, state.online, key, batch_size, h, gamma,
+            p.cfg.train.interventions_offline,
+        )  # fmt: skip
+        return agent.update(batch, critic_only=mode == "critic")
+
+    agent, infos = jax.lax.scan(body, state.agent, jax.random.split(key, n))
+    return state.replace(agent=agent), jax.tree.map(jnp.mean, infos)
