@@ -227,6 +227,15 @@ def _check_shapes(saved: Any, abstract: Any, what: str, where: Path, part: bool 
             )
 
 
+def _all_finite(tree: Any) -> bool:
+    """Every float leaf of a restored tree is finite (a corrupt file restores as garbage)."""
+    return all(
+        np.isfinite(np.asarray(x)).all()
+        for x in jax.tree.leaves(tree)
+        if np.issubdtype(np.asarray(x).dtype, np.floating)
+    )
+
+
 def _restore_state(path: str | Path, abstract: Any, step: int | None, part: bool) -> tuple:
     """(raw tree, meta) of the state item of checkpoint `step` (the latest by default),
     restored against the raw abstract tree `abstract`; with `part`, only its top-level names."""
@@ -255,11 +264,7 @@ def _restore_state(path: str | Path, abstract: Any, step: int | None, part: bool
         raw = mngr.restore(step, args=ocp.args.Composite(state=args))["state"]
     except Exception as e:
         raise CheckpointError(f"{where}: could not be restored ({str(e).splitlines()[0]})") from e
-    if not all(
-        np.isfinite(np.asarray(x)).all()
-        for x in jax.tree.leaves(raw)
-        if np.issubdtype(np.asarray(x).dtype, np.floating)
-    ):
+    if not _all_finite(raw):
         raise CheckpointError(f"{where}: the state holds non-finite values (corrupt checkpoint)")
     return raw, meta
 
@@ -469,10 +474,6 @@ def load_policy(path: str | Path) -> tuple[Any, Any]:
             f"{agent_dir}: could not be restored ({str(e).splitlines()[0]})"
         ) from e
     agent = from_raw(_fill_acting(raw, abstract_raw), abstract)
-    if not all(
-        np.isfinite(np.asarray(x)).all()
-        for x in jax.tree.leaves(raw)
-        if np.issubdtype(np.asarray(x).dtype, np.floating)
-    ):
+    if not _all_finite(raw):
         raise CheckpointError(f"{agent_dir}: holds non-finite values (corrupt)")
     return cfg, agent

@@ -340,6 +340,45 @@ def _write_weights(out_dir: Path, state: dict[str, np.ndarray]) -> str:
     return "policy.pt"
 
 
+def _agent_kind(cfg: config_lib.Config, agent: Any) -> str:
+    """The agent kind of `cfg`'s method; raises ExportError where `agent` is not of it or was
+    trained with another config."""
+    method = cfg.train.method
+    if method not in config_lib.METHODS:
+        raise ExportError(f"unknown method {method!r}; known: {', '.join(config_lib.METHODS)}")
+    kind = config_lib.METHODS[method]["agent"]
+    if not isinstance(agent, AGENTS[kind]):
+        raise ExportError(
+            f"method {method!r} trains a {AGENTS[kind].__name__}, got "
+            f"{type(agent).__name__}; the checkpoint and its config do not belong together"
+        )
+    if agent.config != cfg.agent:
+        raise ExportError(
+            "the agent's own config differs from cfg.agent; export with the config it was "
+            "trained with"
+        )
+    return kind
+
+
+def _action_spec(env: Any, chunk_length: int) -> dict[str, Any]:
+    """`policy.json`'s description of the action the exported module emits."""
+    return {
+        "dim": ACTION_DIM,
+        "chunk_length": chunk_length,
+        "output_dim": chunk_length * ACTION_DIM,
+        "layout": "time-major chunk: [a_t, a_t+1, ...], each a = [dp(3), dr(3), g]",
+        "range": [-1.0, 1.0],
+        "max_delta_pos_m": env.max_delta_pos,
+        "max_delta_rot_deg": env.max_delta_rot_deg,
+        "scaling": (
+            "dp * max_delta_pos_m (m per axis) and dr * max_delta_rot_deg (deg, rotation "
+            "vector per axis) move the suction-face target from its current pose; g > 0 "
+            "holds suction"
+        ),
+        "control_hz": round(1.0 / env.control_dt, 6),
+    }
+
+
 def export_agent(
     cfg: config_lib.Config,
     agent: Any,
@@ -361,20 +400,7 @@ def export_agent(
     the exported seed's agent as a policy directory, with ``source_info`` (where the agent came
     from) in its ``meta.json``. Returns ``out_dir``.
     """
-    method = cfg.train.method
-    if method not in config_lib.METHODS:
-        raise ExportError(f"unknown method {method!r}; known: {', '.join(config_lib.METHODS)}")
-    kind = config_lib.METHODS[method]["agent"]
-    if not isinstance(agent, AGENTS[kind]):
-        raise ExportError(
-            f"method {method!r} trains a {AGENTS[kind].__name__}, got "
-            f"{type(agent).__name__}; the checkpoint and its config do not belong together"
-        )
-    if agent.config != cfg.agent:
-        raise ExportError(
-            "the agent's own config differs from cfg.agent; export with the config it was "
-            "trained with"
-        )
+    method, kind = cfg.train.method, _agent_kind(cfg, agent)
     policy_agent: QCFQLAgent | SACAgent = agent.policy if kind == "flow_bc" else agent
     if policy_agent.act_dim != ACTION_DIM:
         raise ExportError(f"act_dim={policy_agent.act_dim}; the env's action is {ACTION_DIM}-D")
@@ -410,7 +436,6 @@ def export_agent(
     weights = _write_weights(out_dir, state)
     # the Torch module file itself (importing it here would need torch even to export)
     shutil.copyfile(Path(__file__).with_name("torch_policy.py"), out_dir / "policy.py")
-    env = cfg.env
     spec = {
         "format": FORMAT,
         "method": method,
@@ -430,21 +455,7 @@ def export_agent(
             # module (x / 255 - 0.5), so there is nothing to apply beforehand.
             "normalization": None,
         },
-        "action": {
-            "dim": ACTION_DIM,
-            "chunk_length": chunk_length,
-            "output_dim": chunk_length * ACTION_DIM,
-            "layout": "time-major chunk: [a_t, a_t+1, ...], each a = [dp(3), dr(3), g]",
-            "range": [-1.0, 1.0],
-            "max_delta_pos_m": env.max_delta_pos,
-            "max_delta_rot_deg": env.max_delta_rot_deg,
-            "scaling": (
-                "dp * max_delta_pos_m (m per axis) and dr * max_delta_rot_deg (deg, rotation "
-                "vector per axis) move the suction-face target from its current pose; g > 0 "
-                "holds suction"
-            ),
-            "control_hz": round(1.0 / env.control_dt, 6),
-        },
+        "action": _action_spec(cfg.env, chunk_length),
         "encoder": enc,
         # float32 here; training may have run the backbone in bf16 over the same weights
         "trained_backbone_dtype": cfg.agent.encoder.dtype,

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from iil_jax import checkpoint, evaluate, train
+from iil_jax import checkpoint, evaluate, train, video
 from iil_jax import config as config_lib
 from iil_jax.agents import AGENTS
 from iil_jax.envs import ACTION_DIM, scene, viewer
@@ -103,7 +103,7 @@ def test_cli_writes_the_report_as_json(runs, tmp_path, capsys):
     printed = capsys.readouterr().out
     r = json.loads(out.read_text())
     assert r["episodes"] == EPISODES and r["seeds"] == [0] and r["checkpoint_step"] == 0
-    assert r["condition"] == {"randomised": list(evaluate.PIN_FIELDS)}
+    assert r["condition"] == {"randomised": list(evaluator.PIN_FIELDS)}
     (s,) = r["per_seed"]
     assert s["episodes"] == EPISODES
     assert s["successes"] + sum(s["failures"].values()) == EPISODES
@@ -208,10 +208,10 @@ def test_video_falls_back_to_gif_without_an_mp4_encoder(tmp_path, monkeypatch, c
     from PIL import Image, ImageSequence
 
     frames = [Image.new("RGB", (33, 21), (i * 40, 0, 0)) for i in range(3)]
-    monkeypatch.setattr(evaluate.shutil, "which", lambda _: None)
+    monkeypatch.setattr(video.shutil, "which", lambda _: None)
     monkeypatch.setitem(sys.modules, "imageio", None)  # import fails
     monkeypatch.setitem(sys.modules, "imageio.v2", None)
-    written = evaluate.write_video(frames, tmp_path / "clip.mp4", 10, [1, 1, 4])
+    written = video.write_video(frames, tmp_path / "clip.mp4", 10, [1, 1, 4])
     assert written == tmp_path / "clip.gif" and written.is_file()
     assert "no MP4 encoder" in capsys.readouterr().err
     img = Image.open(written)
@@ -288,25 +288,25 @@ def _fake_rollout(monkeypatch, cfg, frames=3):
         "force": np.zeros((frames, 1)),
         "success": np.array([True]),
     }
-    monkeypatch.setattr(evaluate, "make_video_rollout", lambda *a: lambda *b: rec)
+    monkeypatch.setattr(video, "make_video_rollout", lambda *a: lambda *b: rec)
 
     def drawer(cfg, size):
         return lambda q: {c: np.full((len(q), size, size, 3), v, np.uint8)
                           for c, v in (("wrist", 60), ("side", 120))}  # fmt: skip
 
-    monkeypatch.setattr(evaluate, "make_drawer", drawer)
+    monkeypatch.setattr(video, "make_drawer", drawer)
 
 
 def test_the_third_person_view_renders_the_workcell(tiny):
     cfg = tiny
     mj_model, info = scene.build(cfg.env.scene)
     try:
-        view = viewer.ThirdPersonViewer(mj_model, *evaluate.view_shape(64))
+        view = viewer.ThirdPersonViewer(mj_model, *video.view_shape(64))
     except viewer.ViewerUnavailable as e:
         pytest.skip(f"no GL here: {e}")
     with view:
         img = view(_staging_qpos(mj_model, info))
-    assert img.shape == (*evaluate.view_shape(64), 3) and img.dtype == np.uint8
+    assert img.shape == (*video.view_shape(64), 3) and img.dtype == np.uint8
     colours = np.unique(img.reshape(-1, 3), axis=0)
     assert len(colours) > 50 and img.std() > 10  # a scene, not one flat colour
     # the arm's orange links are in view
@@ -321,16 +321,16 @@ def test_the_video_shows_the_view_beside_the_cameras_or_falls_back(
 
     cfg, size = tiny, 32
     _fake_rollout(monkeypatch, cfg)
-    args = (cfg, None, None, evaluate.Condition(), 1, EPISODES)
+    args = (cfg, None, None, evaluator.Condition(), 1, EPISODES)
     try:
         viewer.ThirdPersonViewer(scene.build(cfg.env.scene)[0], 8, 8).close()
         has_gl = True
     except viewer.ViewerUnavailable:
         has_gl = False
     if has_gl:
-        v = evaluate.video(*args, tmp_path / "view.gif", size)
+        v = video.video(*args, tmp_path / "view.gif", size)
         assert v["third_person"] and v["frames"] == 3
-        view_h, view_w = evaluate.view_shape(size)
+        view_h, view_w = video.view_shape(size)
         img = Image.open(tmp_path / "view.gif")
         assert img.size == (view_w + 4 + size, view_h + 18)
         frame = np.asarray(img.convert("RGB"))
@@ -344,7 +344,7 @@ def test_the_video_shows_the_view_beside_the_cameras_or_falls_back(
 
     monkeypatch.setattr(viewer, "new_renderer", no_gl)
     capsys.readouterr()
-    v = evaluate.video(*args, tmp_path / "cams.gif", size)
+    v = video.video(*args, tmp_path / "cams.gif", size)
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "without the third-person view" in err[0] and "libosmesa6" in err[0]
     assert not v["third_person"]
@@ -354,8 +354,8 @@ def test_the_video_shows_the_view_beside_the_cameras_or_falls_back(
 def test_a_video_stride_keeps_real_time_and_the_last_frame(tiny, tmp_path, monkeypatch):
     _fake_rollout(monkeypatch, tiny, frames=6)  # steps 0..5
     monkeypatch.setattr(viewer, "new_renderer", lambda *_: (_ for _ in ()).throw(RuntimeError()))
-    args = (tiny, None, None, evaluate.Condition(), 1, EPISODES, tmp_path / "s.gif", 16)
-    whole, strided = evaluate.video(*args), evaluate.video(*args, stride=2)
+    args = (tiny, None, None, evaluator.Condition(), 1, EPISODES, tmp_path / "s.gif", 16)
+    whole, strided = video.video(*args), video.video(*args, stride=2)
     assert whole["frames"] == 6 and strided["frames"] == 4  # steps 0, 2, 4 and the last, 5
     assert strided["duration_s"] == whole["duration_s"]  # each kept frame shown for 2 steps
 
@@ -372,11 +372,11 @@ def test_video_shows_each_episode_to_its_end(runs, tmp_path):
     # every step of each episode and its first frame, the last one held a little longer
     assert v["frames"] == sum(e["steps"] + 1 for e in v["episodes"])
     dt = runs["config"].env.control_dt
-    held = v["frames"] + 2 * (evaluate.HOLD_LAST - 1)
+    held = v["frames"] + 2 * (video.HOLD_LAST - 1)
     assert v["duration_s"] == pytest.approx(held * dt)
     img = Image.open(gif)
     if v["third_person"]:  # view | wrist over side, the caption bar at least 18 pixels
-        view_h, view_w = evaluate.view_shape(32)
+        view_h, view_w = video.view_shape(32)
         assert img.size == (view_w + 4 + 32, view_h + 18)
     else:
         assert img.size == (2 * 32 + 4, 32 + 18)
@@ -392,7 +392,7 @@ def test_unpinned_episodes_equal_the_trainers_held_out_evaluation(runs):
     key = jax.random.key(cfg.train.eval_seed)
     theirs = jax.device_get(loop.compile_phases(cfg).evaluate(agent, key))
     ours = jax.device_get(
-        evaluate.make_evaluate(cfg, EPISODES)(agent, key, *evaluate.Condition().arrays())
+        evaluator.make_evaluate(cfg, EPISODES)(agent, key, *evaluator.Condition().arrays())
     )
     for k in ("success", "steps"):
         np.testing.assert_array_equal(ours[k], theirs[k])

@@ -386,7 +386,7 @@ def test_cli_exports_a_saved_checkpoint(tmp_path, capsys):
     run = tmp_path / "run"
     mngr = checkpoint.manager(run / checkpoint.CHECKPOINT_DIR)
     meta = {"config": config_lib.to_dict(cfg), "seeds": [0]}
-    checkpoint.save(mngr, 1, agent, {"unused": jnp.zeros(1)}, meta)
+    checkpoint.save(mngr, 1, {"agent": agent, "offline": {"unused": jnp.zeros(1)}}, meta)
 
     assert export.main([str(tmp_path / "nowhere"), "--out", str(tmp_path / "x")]) == 2
     assert "no checkpoints found" in capsys.readouterr().err

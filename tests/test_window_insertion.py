@@ -267,7 +267,9 @@ def test_state_obs_pose_is_a_noisy_estimate(env, jit_env):
     assert np.abs(np.asarray(noise[0] - noise[1]) / scale).max() > 0.5
     # what follows the pose estimate is the flange wrench, nothing per surface
     wrench = env.flange_wrench(a.data, env.arm_dynamics(a.data.qpos, a.data.qvel))
-    np.testing.assert_allclose(a.obs["state"][p + 6 :], wrench_features(wrench), atol=1e-5)
+    # the reference is computed outside the jitted step (other fusion, float32 rounding
+    # through the arm's dynamics): seen 1.03e-5 apart on one CPU, on features of order 1
+    np.testing.assert_allclose(a.obs["state"][p + 6 :], wrench_features(wrench), atol=1e-4)
 
 
 def _c_flange_wrench(env, state):

@@ -227,13 +227,8 @@ def _check(where: str, key: str, arr: np.ndarray, shape: tuple, dtype: str) -> N
         raise _fail(where, f"{key!r} has shape {tuple(arr.shape)}, expected {tuple(shape)}")
 
 
-def load(
-    path: str | Path, obs_spec: Mapping[str, tuple[tuple[int, ...], Any]] | None = None
-) -> DemoSet:
-    """Loads and validates a dataset directory. `obs_spec` (e.g. `env.observation_spec()`)
-    additionally requires these observation modes with these shapes and dtypes.
-
-    Raises DemoFormatError (a ValueError) naming the file and key of the first problem."""
+def _read_metadata(path: Path, obs_spec: Mapping[str, tuple] | None) -> dict[str, Any]:
+    """The checked ``metadata.json`` of the dataset at `path` (see `load`)."""
     path = Path(path)
     meta_file, steps_file = path / METADATA_FILE, path / STEPS_FILE
     if not path.is_dir():
@@ -281,7 +276,12 @@ def load(
                     f"observation mode {mode!r} is {meta['obs'].get(mode)!r}; the env "
                     f"expects {want!r}",
                 )
+    return meta
 
+
+def _read_arrays(path: Path, meta: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The arrays of ``steps.npz``, each checked against `meta`'s shapes and dtypes."""
+    meta_file, steps_file = path / METADATA_FILE, path / STEPS_FILE
     try:
         with np.load(steps_file, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
@@ -327,7 +327,13 @@ def load(
             raise _fail(
                 where, f"'extra/{x}' must have {n} rows, has shape {arrays[f'extra/{x}'].shape}"
             )
+    return arrays
 
+
+def _check_episodes(where: str, arrays: dict[str, np.ndarray]) -> None:
+    """Values and episode boundaries: finite, actions in [-1, 1], episodes back to back, episode
+    ends flagged on last steps only."""
+    n = arrays["action"].shape[0]
     action = arrays["action"]
     if not np.all(np.isfinite(action)):
         raise _fail(where, "'action' contains NaN or inf")
@@ -360,6 +366,20 @@ def load(
             where, f"'terminated' and 'truncated' both set at step {int(np.argmax(term & trunc))}"
         )
 
+
+def load(
+    path: str | Path, obs_spec: Mapping[str, tuple[tuple[int, ...], Any]] | None = None
+) -> DemoSet:
+    """Loads and validates a dataset directory. `obs_spec` (e.g. `env.observation_spec()`)
+    additionally requires these observation modes with these shapes and dtypes.
+
+    Raises DemoFormatError (a ValueError) naming the file and key of the first problem."""
+    path = Path(path)
+    meta = _read_metadata(path, obs_spec)
+    arrays = _read_arrays(path, meta)
+    _check_episodes(str(path / STEPS_FILE), arrays)
+    action, term, trunc = arrays["action"], arrays["terminated"], arrays["truncated"]
+    lengths, starts = arrays["episode_length"], arrays["episode_start"]
     return DemoSet(
         obs={m: arrays[f"obs/{m}"] for m in meta["obs"]},
         final_obs={m: arrays[f"final_obs/{m}"] for m in meta["obs"]},

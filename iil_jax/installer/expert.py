@@ -190,6 +190,45 @@ def ready_to_insert(
     return (mem.phase == ALIGN) & aligned(cfg, cues, mem.aim_pos, mem.aim_rot) & at_standoff
 
 
+def _phase_actions(
+    cfg: InstallerConfig, geom: Geometry, cues: Cues, mem: ExpertMemory, contact: jax.Array
+) -> jax.Array:
+    """The action (7,) of every phase, ``[len(PHASES), 7]``, for the memory `mem` of the phase
+    just decided (align, insert, seat, retract, pivot, wiggle, in `PHASES` order)."""
+    depth, full = cues.depth(geom), geom.full_depth
+    lead = P.leading_depth(geom, cues)
+    gain = cfg.align_gain
+    axis_vec = jax.nn.one_hot(mem.pivot_axis, 3)
+    to = lambda target, limit: jnp.clip(gain * (target - depth), -limit, limit)
+    # align: square up where it is (a 5 deg panel sweeps 22 mm of the 50 mm staging gap), then
+    # close in to the standoff once the corners cannot reach the buck on the way
+    aim_pos, aim_rot = mem.aim_pos, mem.aim_rot
+    tilt = P.tilt_deg(cues.rot_err - aim_rot)
+    closing = jnp.clip(gain * (-cfg.standoff - lead), -APPROACH_SPEED, APPROACH_SPEED)
+    approach = jnp.where(tilt < APPROACH_TILT_DEG, closing, 0.0)
+    align_act = servo(cfg, geom, cues, approach, aim_rot, aim_pos)
+    # push only while square; in contact and off square, ease off so the panel can turn back
+    hold = jnp.where(contact, -EASE_OFF, 0.0)
+    push = jnp.where(square(cfg, cues, aim_pos, aim_rot), cfg.push_step, hold)
+    insert_act = servo(cfg, geom, cues, push, aim_rot, aim_pos)
+    seat_advance = to(full + cfg.seat_preload, cfg.push_step)
+    seat_act = servo(cfg, geom, cues, seat_advance, aim_rot, aim_pos)
+    # retracting: follow the panel's own rotation (half gain) so it backs out of the wedge freely
+    back = jnp.clip(gain * (mem.retract_to - lead), -APPROACH_SPEED, APPROACH_SPEED)
+    retract_act = servo(cfg, geom, cues, back, aim_rot, aim_pos, gain=0.5 * gain)
+    # a roll pivot sweeps the corners 4x further than a yaw/pitch one of the same angle
+    pivot_size = jnp.deg2rad(cfg.pivot_deg) * jnp.where(mem.pivot_axis == 0, 0.25, 1.0)
+    pivot_rot = aim_rot + mem.pivot_dir * pivot_size * axis_vec
+    pivot_act = servo(cfg, geom, cues, back, pivot_rot, aim_pos)
+    swing = jnp.where(mem.phase_steps % 2 == 0, -1.0, 1.0) * mem.pivot_dir
+    wiggle_size = jnp.deg2rad(cfg.wiggle_deg) * jnp.where(mem.pivot_axis == 0, 0.25, 1.0)
+    wiggle_rot = aim_rot + swing * wiggle_size * axis_vec
+    wiggle_ok = square(cfg, cues, aim_pos, aim_rot, slack_deg=cfg.wiggle_deg)
+    wiggle_push = jnp.where(wiggle_ok, 0.5 * cfg.push_step, hold)
+    wiggle_act = servo(cfg, geom, cues, wiggle_push, wiggle_rot, aim_pos)
+    return jnp.stack([align_act, insert_act, seat_act, retract_act, pivot_act, wiggle_act])
+
+
 def expert_policy(
     cfg: InstallerConfig,
     geom: Geometry,
@@ -276,37 +315,7 @@ def expert_policy(
     )
 
     # ---- act in the (new) phase
-    gain = cfg.align_gain
-    axis_vec = jax.nn.one_hot(mem.pivot_axis, 3)
-    to = lambda target, limit: jnp.clip(gain * (target - depth), -limit, limit)
-    # align: square up where it is (a 5 deg panel sweeps 22 mm of the 50 mm staging gap), then
-    # close in to the standoff once the corners cannot reach the buck on the way
-    aim_pos, aim_rot = mem.aim_pos, mem.aim_rot
-    tilt = P.tilt_deg(cues.rot_err - aim_rot)
-    closing = jnp.clip(gain * (-cfg.standoff - lead), -APPROACH_SPEED, APPROACH_SPEED)
-    approach = jnp.where(tilt < APPROACH_TILT_DEG, closing, 0.0)
-    align_act = servo(cfg, geom, cues, approach, aim_rot, aim_pos)
-    # push only while square; in contact and off square, ease off so the panel can turn back
-    hold = jnp.where(contact, -EASE_OFF, 0.0)
-    push = jnp.where(square(cfg, cues, aim_pos, aim_rot), cfg.push_step, hold)
-    insert_act = servo(cfg, geom, cues, push, aim_rot, aim_pos)
-    seat_advance = to(full + cfg.seat_preload, cfg.push_step)
-    seat_act = servo(cfg, geom, cues, seat_advance, aim_rot, aim_pos)
-    # retracting: follow the panel's own rotation (half gain) so it backs out of the wedge freely
-    back = jnp.clip(gain * (mem.retract_to - lead), -APPROACH_SPEED, APPROACH_SPEED)
-    retract_act = servo(cfg, geom, cues, back, aim_rot, aim_pos, gain=0.5 * gain)
-    # a roll pivot sweeps the corners 4x further than a yaw/pitch one of the same angle
-    pivot_size = jnp.deg2rad(cfg.pivot_deg) * jnp.where(mem.pivot_axis == 0, 0.25, 1.0)
-    pivot_rot = aim_rot + mem.pivot_dir * pivot_size * axis_vec
-    pivot_act = servo(cfg, geom, cues, back, pivot_rot, aim_pos)
-    swing = jnp.where(mem.phase_steps % 2 == 0, -1.0, 1.0) * mem.pivot_dir
-    wiggle_size = jnp.deg2rad(cfg.wiggle_deg) * jnp.where(mem.pivot_axis == 0, 0.25, 1.0)
-    wiggle_rot = aim_rot + swing * wiggle_size * axis_vec
-    wiggle_ok = square(cfg, cues, aim_pos, aim_rot, slack_deg=cfg.wiggle_deg)
-    wiggle_push = jnp.where(wiggle_ok, 0.5 * cfg.push_step, hold)
-    wiggle_act = servo(cfg, geom, cues, wiggle_push, wiggle_rot, aim_pos)
-    acts = jnp.stack([align_act, insert_act, seat_act, retract_act, pivot_act, wiggle_act])
-    action = acts[mem.phase]
+    action = _phase_actions(cfg, geom, cues, mem, contact)[mem.phase]
     action = jnp.where(cues.suction > 0.5, action, regrip_action(geom, cues))
     return action, mem
 

@@ -178,6 +178,24 @@ class ControlSharing:
             inside_start=inside_start,
         )
 
+    def _episode(self, ep: dict, drives, started, hazard_count, ended) -> tuple[dict, dict]:
+        """Episode accumulators advanced by this step, reset where the episode ended, and
+        their `installer/episode/` metrics (meaningful where it ended). Leaves (B,)."""
+        ep = {
+            "steps": ep["steps"] + 1,
+            "intervened": ep["intervened"] + drives.astype(jnp.int32),
+            "takeovers": ep["takeovers"] + started.astype(jnp.int32),
+            "hazards": ep["hazards"] + hazard_count,
+        }
+        metrics = {
+            "installer/episode/steps": ep["steps"].astype(jnp.float32),
+            "installer/episode/intervention_rate": ep["intervened"] / ep["steps"],
+            "installer/episode/takeover_s": ep["intervened"] * self.geom.control_dt,
+            "installer/episode/takeovers": ep["takeovers"].astype(jnp.float32),
+            "installer/episode/hazards": ep["hazards"].astype(jnp.float32),
+        }
+        return jax.tree.map(lambda v: jnp.where(ended, 0, v), ep), metrics
+
     def step(self, ss: SharingState, agent_action: jax.Array) -> tuple[SharingState, dict]:
         """One lockstep step. agent_action (B, 7). Returns the next state and
         {"transition": replay transition (obs, action, reward, terminated, truncated,
@@ -208,24 +226,8 @@ class ControlSharing:
         fresh_expert = jax.vmap(lambda c, k: E.init_memory(cfg, geom, c, k))(new_cues, key_init)
         expert_mem = where_worlds(ended, fresh_expert, expert_mem)
 
-        # episode accumulators (including this step), reported where the episode ended
-        ep = ss.episode
         started_prev = drives & (ss.segment_steps == 0)
-        ep = {
-            "steps": ep["steps"] + 1,
-            "intervened": ep["intervened"] + drives.astype(jnp.int32),
-            "takeovers": ep["takeovers"] + started_prev.astype(jnp.int32),
-            "hazards": ep["hazards"] + hazard_count,
-        }
-        dt = geom.control_dt
-        episode_metrics = {
-            "installer/episode/steps": ep["steps"].astype(jnp.float32),
-            "installer/episode/intervention_rate": ep["intervened"] / ep["steps"],
-            "installer/episode/takeover_s": ep["intervened"] * dt,
-            "installer/episode/takeovers": ep["takeovers"].astype(jnp.float32),
-            "installer/episode/hazards": ep["hazards"].astype(jnp.float32),
-        }
-        ep = jax.tree.map(lambda v: jnp.where(ended, 0, v), ep)
+        ep, episode_metrics = self._episode(ss.episode, drives, started_prev, hazard_count, ended)
 
         # who drives the next step (decided on the new observation)
         seg = jnp.where(drives, ss.segment_steps + 1, 0)
@@ -266,14 +268,15 @@ class ControlSharing:
             "next_obs": nxt.info["terminal_obs"],
         }
         f32 = lambda b: b.astype(jnp.float32)
+        triggers = {
+            f"installer/trigger/{name}": f32(started_prev & (ss.trigger == i))
+            for i, name in enumerate(P.PREDICATES)
+        }
         metrics = {
             "installer/intervened": f32(drives),
             "installer/takeover_start": f32(started_prev),
             **{f"installer/fired/{k}": f32(v) for k, v in fired_now.items()},
-            **{
-                f"installer/trigger/{name}": f32(started_prev & (ss.trigger == i))
-                for i, name in enumerate(P.PREDICATES)
-            },
+            **triggers,
             **{f"installer/hazard/{k}": f32(v) for k, v in hazard.items()},
             **episode_metrics,
         }

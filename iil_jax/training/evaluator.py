@@ -5,6 +5,8 @@ iil_jax.evaluate` and its videos (with `record`, every step's pose for drawing).
 alone (no installer), one episode per world and no auto-reset; finished worlds are frozen where
 they ended. `evaluate` is the trainer's held-out evaluation on `Protocol.eval_env`, and
 `eval_row` turns its per-episode outputs (numpy, after `device_get`) into the logged `eval/` row.
+`python -m iil_jax.evaluate` adds partially pinned starts (`Condition`, `starts`) in one program
+(`make_evaluate`) and a per-episode report (`seed_report`).
 
 Failure modes of an episode that did not seat, judged from where it ended (depth is the panel's
 insertion depth: 0 at the buck's front face, the jamb depth, 60 mm, at the seat):
@@ -23,6 +25,8 @@ insertion depth: 0 at the buck's front face, the jamb depth, 60 mm, at the seat)
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 from typing import Any
 
@@ -31,9 +35,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from iil_jax.envs import ACTION_DIM, BatchEnv, InitialCondition, State
+from iil_jax import config as config_lib
+from iil_jax.envs import ACTION_DIM, BatchEnv, InitialCondition, State, scene
 from iil_jax.installer import predicates
 from iil_jax.pytree import where_worlds
+from iil_jax.training import phases
 
 FAILURE_MODES = (
     "entry_wedging",
@@ -229,3 +235,141 @@ def evaluate(p, agent: Any, key: jax.Array, init: InitialCondition | None = None
         init = jax.tree.map(lambda x: jnp.broadcast_to(x, (env.num_envs, *jnp.shape(x))), init)
     state = env.reset(key_reset, init)
     return run_episodes(env, agent, state, key_act, p.horizon, p.cfg.env.horizon, p.cfg.installer)
+
+
+PIN_FIELDS = ("pos_offset", "rot_offset_deg", "friction")
+
+
+# ---------------------------------------------------------------------------------- pinned starts
+@dataclasses.dataclass(frozen=True)
+class Condition:
+    """Which parts of the start are pinned (None: drawn from the scene's randomisation).
+
+    pos_offset_mm: (3,) mm, world frame; rot_offset_deg: (3,) deg rotation vector; friction: one
+    Coulomb coefficient for every buck surface."""
+
+    pos_offset_mm: tuple[float, float, float] | None = None
+    rot_offset_deg: tuple[float, float, float] | None = None
+    friction: float | None = None
+
+    def validate(self, env_cfg) -> None:
+        """Raises ConfigError for a start the scene cannot hold (inside the buck, mu < 0)."""
+        if self.friction is not None and not (math.isfinite(self.friction) and self.friction >= 0):
+            raise config_lib.ConfigError(f"--friction {self.friction!r}: need a finite mu >= 0")
+        pos = np.abs(np.asarray(self.pos_offset_mm or (0.0, 0.0, 0.0))) / 1000.0
+        rot = np.abs(np.asarray(self.rot_offset_deg or (0.0, 0.0, 0.0)))
+        if not (np.isfinite(pos).all() and np.isfinite(rot).all()):
+            raise config_lib.ConfigError("--pos-offset/--rot-offset: need finite numbers")
+        # the same bound EnvConfig.validate puts on the randomisation: a start whose leading
+        # corner is already inside the buck is a blown-up contact, not an episode
+        pos_max = pos.max() if self.pos_offset_mm else env_cfg.pos_noise
+        rot_max = rot.max() if self.rot_offset_deg else env_cfg.rot_noise_deg
+        lead = 2 * scene.PANEL_HALF_WIDTH * np.sin(np.deg2rad(rot_max)) + pos_max
+        if lead >= env_cfg.scene.staging_gap:
+            raise config_lib.ConfigError(
+                f"pinned start: the panel's leading corner would move {lead * 1000:.1f} mm "
+                f"forward, beyond the {env_cfg.scene.staging_gap * 1000:.0f} mm gap to the buck "
+                "at the staging pose; use smaller --pos-offset/--rot-offset"
+            )
+
+    def arrays(self) -> tuple[InitialCondition, jax.Array]:
+        """(pinned values as one unbatched InitialCondition, (3,) bool mask of pinned fields)."""
+        pin = InitialCondition.make(
+            pos_offset=np.asarray(self.pos_offset_mm or (0.0, 0.0, 0.0)) / 1000.0,
+            rot_offset_deg=self.rot_offset_deg or (0.0, 0.0, 0.0),
+            friction=0.0 if self.friction is None else self.friction,
+        )
+        mask = jnp.asarray(
+            [self.pos_offset_mm is not None, self.rot_offset_deg is not None,
+             self.friction is not None]
+        )  # fmt: skip
+        return pin, mask
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "randomised": [
+                f for f, v in zip(PIN_FIELDS, dataclasses.astuple(self), strict=True) if v is None
+            ],
+            **{k: v for k, v in dataclasses.asdict(self).items() if v is not None},
+        }
+
+
+def starts(env, key_reset: jax.Array, n: int, pin: InitialCondition, mask: jax.Array):
+    """Batched InitialCondition ``[n]``: the scene's draw for each world, pinned fields replaced.
+
+    The draw is the one `BatchEnv.reset(key_reset)` makes without `init` (world i's key is
+    ``split(key_reset, n)[i]``, its condition drawn from that key's first split), so with
+    nothing pinned the episodes are exactly the trainer's held-out ones."""
+    keys = jax.random.split(key_reset, n)
+    drawn = jax.vmap(lambda k: env.sample_initial_condition(jax.random.split(k)[0]))(keys)
+    fields = [
+        jnp.where(m, jnp.broadcast_to(p, d.shape), d)
+        for m, p, d in zip(mask, (pin.pos_offset, pin.rot_offset_deg, pin.friction),
+                           (drawn.pos_offset, drawn.rot_offset_deg, drawn.friction), strict=True)
+    ]  # fmt: skip
+    return InitialCondition(*fields)
+
+
+@functools.lru_cache(maxsize=4)
+def make_evaluate(cfg: config_lib.Config, n: int):
+    """Jitted ``evaluate(agent, key, pin, mask) -> dict`` of ``n`` held-out episodes (cached per
+    config: evaluating another checkpoint or condition of the same run compiles nothing new).
+
+    The episode loop is the trainer's own (`evaluate`, which also counts
+    hazards per step); this adds the partially pinned starts: one program serves randomised and
+    pinned starts (`pin`, `mask` are traced). Outputs as the trainer's, plus ``start`` (the
+    episodes' InitialCondition, leaves ``[n, 3]`` / ``[n, 5]``). `cfg.train.eval_episodes`
+    must be `n`."""
+    p = phases.protocol(cfg)
+
+    def run(agent, key, pin, mask):
+        init = starts(p.env, jax.random.split(key)[0], n, pin, mask)
+        return {**evaluate(p, agent, key, init), "start": init}
+
+    return jax.jit(run)
+
+
+def seed_report(out: dict[str, Any], full_depth: float, control_dt: float) -> dict[str, Any]:
+    """One seed's report (JSON-ready) from `make_evaluate`'s numpy outputs: the trainer's
+    `eval/` row (`eval_row`) with per-episode detail."""
+    row = eval_row(out, full_depth, control_dt)
+    success = np.asarray(out["success"], bool)
+    steps = np.asarray(out["steps"])
+    modes = failure_modes(out, full_depth)
+    seat_s = steps[success] * control_dt
+    start = out["start"]
+    hazards = {
+        k: {"steps": int(v.sum()), "episodes": int((v > 0).sum())}
+        for k, v in ((k, np.asarray(out["hazard_steps"][k])) for k in predicates.HAZARDS)
+    }
+    any_hazard = np.any([np.asarray(out["hazard_steps"][k]) > 0 for k in predicates.HAZARDS], 0)
+    return {
+        "episodes": int(success.size),
+        "successes": int(success.sum()),
+        "success_rate": row["eval/success_rate"],
+        "success_ci95": [row["eval/success_ci_low"], row["eval/success_ci_high"]],
+        "failures": {m: row[f"eval/failure/{m}"] for m in FAILURE_MODES},
+        "time_to_seat_s": {
+            "mean": float(seat_s.mean()) if seat_s.size else None,
+            "median": float(np.median(seat_s)) if seat_s.size else None,
+        },
+        "hazards": hazards,
+        "episodes_with_hazard": int(any_hazard.sum()),
+        "final_depth_mm_mean": row["eval/final_depth_mm"],
+        "final_contact_force_n_mean": row["eval/final_contact_force_n"],
+        "peak_contact_force_n": {
+            "mean": float(np.mean(out["peak_force"])),
+            "max": float(np.max(out["peak_force"])),
+        },
+        "per_episode": {
+            "outcome": modes.tolist(),
+            "steps": steps.tolist(),
+            "peak_contact_force_n": np.round(np.asarray(out["peak_force"]), 2).tolist(),
+            "hazard_steps": {k: np.asarray(out["hazard_steps"][k]).tolist() for k in hazards},
+            "start": {
+                "pos_offset_mm": np.round(np.asarray(start.pos_offset) * 1000, 3).tolist(),
+                "rot_offset_deg": np.round(np.asarray(start.rot_offset_deg), 3).tolist(),
+                "friction": np.round(np.asarray(start.friction), 4).tolist(),
+            },
+        },
+    }

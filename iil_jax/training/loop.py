@@ -181,6 +181,130 @@ def recorded_demos(cfg: config_lib.Config) -> tuple[Any, dict] | None:
 
 
 # ---------------------------------------------------------------------------------- the loop
+@dataclasses.dataclass
+class _Session:
+    """What one process of a run works with: the phases, the seeds, the logger (brax's
+    ``progress_fn``: every row goes through it) and the checkpoint manager."""
+
+    cfg: config_lib.Config
+    ph: Phases
+    seeds: tuple[int, ...]
+    logger: RunLogger
+    mngr: Any
+
+    def per_seed(self, tree: Any) -> list[Any]:
+        return [seed_slice(tree, i, len(self.seeds)) for i in range(len(self.seeds))]
+
+    def steps_of(self, state: TrainState) -> list[int]:
+        return [int(np.asarray(x)) for x in self.per_seed(state.agent.step)]
+
+    def evaluate(self, state: TrainState, env_steps: int, tag: str) -> list[dict]:
+        """Held-out evaluation of every seed, logged under `tag`; returns the rows."""
+        t0 = time.perf_counter()
+        key = jax.random.key(self.cfg.train.eval_seed)
+        out = jax.device_get(self.ph.evaluate(state.agent, key))
+        rows = []
+        for seed, part in zip(self.seeds, self.per_seed(out), strict=True):
+            row = evaluator.eval_row(part, self.ph.protocol.full_depth, self.cfg.env.control_dt)
+            row["time/eval_s"] = time.perf_counter() - t0
+            self.logger.log(env_steps, row, stage=tag, seed=seed)
+            rows.append(row)
+        return rows
+
+    def save(self, state: TrainState, epoch: int, env_steps: int) -> None:
+        if not self.cfg.train.checkpoint_buffer:
+            state = state.replace(online=None)
+        meta = {
+            "config": config_lib.to_dict(self.cfg),
+            "seeds": list(self.seeds),
+            "env_steps": env_steps,
+            "logger": self.logger.state_dict(),
+        }
+        checkpoint.save(self.mngr, epoch, state, meta)
+
+    def resume(self) -> tuple[TrainState, int, int]:
+        """(state, epoch, env steps) of the run's last checkpoint."""
+        abstract = abstract_state(self.cfg, len(self.seeds))
+        if not self.cfg.train.checkpoint_buffer:
+            abstract = abstract.replace(online=None)
+        state, meta = checkpoint.restore(self.logger.run_dir, abstract)
+        if meta["seeds"] != list(self.seeds):
+            raise checkpoint.CheckpointError(
+                f"{self.logger.run_dir}: checkpoint holds seeds {meta['seeds']}, asked for "
+                f"{list(self.seeds)}"
+            )
+        if state.online is None:  # saved without its online buffer: start a fresh one
+            state = state.replace(online=self.ph.empty_online(state))
+        self.logger.load_state_dict(meta["logger"])
+        self.logger.console(
+            f"resumed from checkpoint {meta['epoch']} ({meta['env_steps']:,d} env steps)"
+        )
+        return state, meta["epoch"], meta["env_steps"]
+
+    def stage_one(self) -> TrainState:
+        """Stage I: the demonstrations, then behaviour cloning; logged, evaluated, saved."""
+        tc = self.cfg.train
+        t0 = time.perf_counter()
+        state, stats = self.ph.init(seed_keys(self.seeds), recorded_demos(self.cfg))
+        for seed, row in zip(self.seeds, self.per_seed(jax.device_get(stats)), strict=True):
+            self.logger.log(0, {**row, "time/demos_s": time.perf_counter() - t0}, "demos", seed)
+        if tc.bc_steps:
+            t0 = time.perf_counter()
+            state, info = self.ph.update(state, tc.bc_steps, "bc")
+            info = self.per_seed(jax.device_get(info))
+            for seed, row, steps in zip(self.seeds, info, self.steps_of(state), strict=True):
+                row = {**row, "time/bc_s": time.perf_counter() - t0}
+                row["train/gradient_steps"] = steps
+                self.logger.log(0, row, stage="bc", seed=seed)
+        if sum(epochs_of(self.cfg)):
+            self.evaluate(state, 0, "after_bc")
+        self.save(state, 0, 0)
+        return state
+
+    def epoch(self, state: TrainState, epoch: int, env_steps: int) -> tuple[TrainState, int]:
+        """Stage II/III epoch `epoch`: collection, then (Stage III, or a critic warm-up)
+        updates; logged with the progress line. Returns the state and the env steps so far."""
+        cfg, tc = self.cfg, self.cfg.train
+        t0 = time.perf_counter()
+        warm = epoch <= epochs_of(cfg)[0]
+        share_on = jnp.asarray(cfg.method["interventions"] and not warm)
+        active = epoch_control_steps(cfg, epoch)
+        state, out = self.ph.collect(
+            state, tc.steps_per_epoch, share_on, jnp.asarray(active, jnp.int32)
+        )
+        # a sync per epoch (one dispatch latency, against seconds of work) splits its time
+        jax.block_until_ready(state.online)
+        t_collect = time.perf_counter() - t0
+        info = {}
+        critic_warmup = warm and tc.warmup_updates == "critic"
+        if not warm or critic_warmup:  # Stage II takes no gradient step, or critic steps only
+            mode = "critic" if critic_warmup else "online"
+            state, info = self.ph.update(state, tc.updates_per_epoch, mode)
+        b = self.ph.protocol.num_envs
+        env_steps += b * active
+        out, info = jax.device_get((out, info))
+        out = jax.tree.map(lambda x, n=active: x[:n], out)  # the steps this epoch took
+        rate = b * active / (time.perf_counter() - t0)
+        t_update = time.perf_counter() - t0 - t_collect  # with the metrics' transfer
+        memory = device_memory()
+        stage = "warmup" if warm else "online"
+        rows = []
+        parts = (self.seeds, self.per_seed(out), self.per_seed(info), self.steps_of(state))
+        for seed, part, extra, steps in zip(*parts, strict=True):
+            extra = dict(extra)
+            extra["train/gradient_steps"] = steps
+            extra["time/env_steps_per_s"] = rate
+            extra["time/collect_s"] = t_collect  # compilation included on the first epochs
+            extra["time/update_s"] = t_update
+            extra.update(memory)
+            row = self.logger.log_collect(
+                env_steps, part, cfg.env.control_dt, stage=stage, extra=extra, seed=seed
+            )
+            rows.append(row)
+        self.logger.progress(stage, epoch, sum(epochs_of(cfg)), env_steps, rows)
+        return state, env_steps
+
+
 def run(
     cfg: config_lib.Config,
     logger: RunLogger,
@@ -195,126 +319,26 @@ def run(
     job limit, unlike `train.time_limit_min`, which bounds the whole run across resumes)."""
     t_start = time.perf_counter()
     seeds = tuple(seeds or (cfg.train.seed,))
-    s = len(seeds)
-    ph = compile_phases(cfg, s)
     tc = cfg.train
-    b = ph.protocol.num_envs
-    eval_key = jax.random.key(tc.eval_seed)
+    mngr = checkpoint.manager(Path(logger.run_dir) / checkpoint.CHECKPOINT_DIR)
+    run = _Session(cfg, compile_phases(cfg, len(seeds)), seeds, logger, mngr)
+    if resume:
+        state, start, env_steps = run.resume()
+    else:
+        state, start, env_steps = run.stage_one(), 0, 0
     warm_epochs, online_epochs = epochs_of(cfg)
     total = warm_epochs + online_epochs
-    mngr = checkpoint.manager(Path(logger.run_dir) / checkpoint.CHECKPOINT_DIR)
-
-    def evaluate(state: TrainState, env_steps: int, tag: str) -> list[dict]:
-        t0 = time.perf_counter()
-        out = jax.device_get(ph.evaluate(state.agent, eval_key))
-        rows = []
-        for i, seed in enumerate(seeds):
-            row = evaluator.eval_row(
-                seed_slice(out, i, s), ph.protocol.full_depth, cfg.env.control_dt
-            )
-            row["time/eval_s"] = time.perf_counter() - t0
-            logger.log(env_steps, row, stage=tag, seed=seed)
-            rows.append(row)
-        return rows
-
-    def save(state: TrainState, epoch: int, env_steps: int) -> None:
-        if not tc.checkpoint_buffer:
-            state = state.replace(online=None)
-        meta = {
-            "config": config_lib.to_dict(cfg),
-            "seeds": list(seeds),
-            "env_steps": env_steps,
-            "logger": logger.state_dict(),
-        }
-        checkpoint.save(mngr, epoch, state, meta)
-
-    if resume:
-        abstract = abstract_state(cfg, s)
-        if not tc.checkpoint_buffer:
-            abstract = abstract.replace(online=None)
-        state, meta = checkpoint.restore(logger.run_dir, abstract)
-        if meta["seeds"] != list(seeds):
-            raise checkpoint.CheckpointError(
-                f"{logger.run_dir}: checkpoint holds seeds {meta['seeds']}, asked for {list(seeds)}"
-            )
-        if state.online is None:  # saved without its online buffer: start a fresh one
-            state = state.replace(online=ph.empty_online(state))
-        start, env_steps = meta["epoch"], meta["env_steps"]
-        logger.load_state_dict(meta["logger"])
-        logger.console(f"resumed from checkpoint {start} ({env_steps:,d} env steps)")
-    else:
-        # ------------------------------------------------------------ Stage I
-        t0 = time.perf_counter()
-        state, stats = ph.init(seed_keys(seeds), recorded_demos(cfg))
-        stats = jax.device_get(stats)
-        for i, seed in enumerate(seeds):
-            row = {**seed_slice(stats, i, s), "time/demos_s": time.perf_counter() - t0}
-            logger.log(0, row, stage="demos", seed=seed)
-        if tc.bc_steps:
-            t0 = time.perf_counter()
-            state, info = ph.update(state, tc.bc_steps, "bc")
-            info = jax.device_get(info)
-            for i, seed in enumerate(seeds):
-                row = {**seed_slice(info, i, s), "time/bc_s": time.perf_counter() - t0}
-                row["train/gradient_steps"] = int(np.asarray(seed_slice(state.agent.step, i, s)))
-                logger.log(0, row, stage="bc", seed=seed)
-        start, env_steps = 0, 0
-        if total:
-            evaluate(state, 0, "after_bc")
-        save(state, 0, 0)
-
-    # ---------------------------------------------------------------- Stages II and III
     for epoch in range(start + 1, total + 1):
-        t0 = time.perf_counter()
-        warm = epoch <= warm_epochs
-        share_on = jnp.asarray(cfg.method["interventions"] and not warm)
-        active = epoch_control_steps(cfg, epoch)
-        state, out = ph.collect(state, tc.steps_per_epoch, share_on, jnp.asarray(active, jnp.int32))
-        # a sync per epoch (one dispatch latency, against seconds of work) splits its time
-        jax.block_until_ready(state.online)
-        t_collect = time.perf_counter() - t0
-        info = {}
-        critic_warmup = warm and tc.warmup_updates == "critic"
-        if not warm or critic_warmup:  # Stage II takes no gradient step, or critic steps only
-            mode = "critic" if critic_warmup else "online"
-            state, info = ph.update(state, tc.updates_per_epoch, mode)
-        env_steps += b * active
-        out, info = jax.device_get((out, info))
-        out = jax.tree.map(lambda x, n=active: x[:n], out)  # the steps this epoch took
-        rate = b * active / (time.perf_counter() - t0)
-        t_update = time.perf_counter() - t0 - t_collect  # with the metrics' transfer
-        memory = device_memory()
-        rows = []
-        for i, seed in enumerate(seeds):
-            extra = dict(seed_slice(info, i, s))
-            extra["train/gradient_steps"] = int(np.asarray(seed_slice(state.agent.step, i, s)))
-            extra["time/env_steps_per_s"] = rate
-            extra["time/collect_s"] = t_collect  # compilation included on the first epochs
-            extra["time/update_s"] = t_update
-            extra.update(memory)
-            rows.append(
-                logger.log_collect(
-                    env_steps,
-                    seed_slice(out, i, s),
-                    cfg.env.control_dt,
-                    stage="warmup" if warm else "online",
-                    extra=extra,
-                    seed=seed,
-                )
-            )
-        logger.progress("warmup" if warm else "online", epoch, total, env_steps, rows)
+        state, env_steps = run.epoch(state, epoch, env_steps)
         online_epoch = epoch - warm_epochs
-        if not warm and tc.eval_every and online_epoch % tc.eval_every == 0 and epoch < total:
-            evaluate(state, env_steps, "online")
+        due = online_epoch > 0 and bool(tc.eval_every) and online_epoch % tc.eval_every == 0
+        if due and epoch < total:
+            run.evaluate(state, env_steps, "online")
         out_of_time = bool(tc.time_limit_min) and logger.elapsed_s > 60 * tc.time_limit_min
         out_of_walltime = bool(walltime_s) and time.perf_counter() - t_start > walltime_s
-        if (
-            epoch == total
-            or out_of_time
-            or out_of_walltime
-            or (tc.checkpoint_every and epoch % tc.checkpoint_every == 0)
-        ):
-            save(state, epoch, env_steps)
+        every = bool(tc.checkpoint_every) and epoch % tc.checkpoint_every == 0
+        if epoch == total or out_of_time or out_of_walltime or every:
+            run.save(state, epoch, env_steps)
         if out_of_walltime and not out_of_time and epoch < total:
             logger.console(
                 f"walltime reached after epoch {epoch}: checkpointed; continue with "
@@ -324,4 +348,4 @@ def run(
         if out_of_time:
             logger.console(f"time limit of {tc.time_limit_min} min reached after epoch {epoch}")
             break
-    return evaluate(state, env_steps, "final")
+    return run.evaluate(state, env_steps, "final")
