@@ -183,8 +183,8 @@ class TrainConfig:
     seed: int = 0  # one seed; see `seeds` for a vmapped sweep
     num_demos: int = 20  # Stage I: expert episodes recorded as demonstrations
     demos_path: str = ""  # Stage I from a recorded demo set (`python -m iil_jax.demos`, or a
-    # person's, in the `iil_jax.data.demos` format): its first num_demos episodes replace the
-    # scripted demonstrator's ("": the demonstrator records them in the run)
+    # person's, in the format of `iil_jax.data.demo_format`): its first num_demos episodes
+    # replace the scripted demonstrator's ("": the demonstrator records them in the run)
     demo_aim: str = "human"  # Stage I expert's aim: "human" (jams and recoveries, multimodal,
     # as the paper's installer) or "perfect" (installer.aim_* as configured)
     bc_steps: int = 2000  # Stage I: behaviour-cloning updates on the demonstrations

@@ -2,11 +2,11 @@
 
 Rolls the expert out over a batch of randomised worlds (one jitted, scanned program per round of
 `--steps` lockstep steps; rounds repeat that same program until enough episodes succeeded), keeps
-the successful episodes and writes them in the format of `iil_jax.data.demos` (DIR/metadata.json
-and DIR/steps.npz). By default the expert aims like a human (`HUMAN_AIM`), so the demonstrations
-contain jams and the recoveries that resolve them, pivoting left or right at random. A run
-trains on the set with ``--set train.demos_path=DIR`` (Stage I's data instead of the scripted
-demonstrator's).
+the successful episodes and writes them in the format of `iil_jax.data.demo_format`
+(DIR/metadata.json and DIR/steps.npz). By default the expert aims like a human (`HUMAN_AIM`), so
+the demonstrations contain jams and the recoveries that resolve them, pivoting left or right at
+random. A run trains on the set with ``--set train.demos_path=DIR`` (Stage I's data instead of
+the scripted demonstrator's).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import time
 import jax
 import numpy as np
 
-from iil_jax.data import demos as demo_format
+from iil_jax.data import demo_format
 from iil_jax.envs import BatchEnv, EnvConfig, WindowInsertionEnv
 from iil_jax.installer.config import HUMAN_AIM, InstallerConfig
 from iil_jax.installer.expert import PHASES, RECOVERY_PHASES, Installer

@@ -358,7 +358,7 @@ def test_a_walltime_stop_exits_with_the_resume_status(tmp_path, monkeypatch):
 
 def _recorded_set(path, spec, lengths, successes, extra_mode=True):
     """A demo set in the on-disk format with the env's observation keys (plus one it lacks)."""
-    from iil_jax.data import demos as demo_format
+    from iil_jax.data import demo_format
 
     rng = np.random.default_rng(0)
     if extra_mode:

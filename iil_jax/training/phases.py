@@ -25,8 +25,7 @@ from flax import struct
 
 from iil_jax import config as config_lib
 from iil_jax.agents import AGENTS
-from iil_jax.data import demos as demo_format
-from iil_jax.data import replay
+from iil_jax.data import demo_format, replay
 from iil_jax.envs import ACTION_DIM, BatchEnv, WindowInsertionEnv
 from iil_jax.installer import sharing
 from iil_jax.installer.config import HUMAN_AIM

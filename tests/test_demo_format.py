@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from iil_jax.data import demos as D
+from iil_jax.data import demo_format as D
 from iil_jax.envs import EnvConfig, WindowInsertionEnv
 from iil_jax.installer import expert as E
 from iil_jax.installer.rollouts import expert_rollout, init_carry
