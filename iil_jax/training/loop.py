@@ -86,7 +86,9 @@ def compile_phases(cfg: config_lib.Config, num_seeds: int = 1) -> Phases:
         collect = jax.vmap(collect, in_axes=(0, 0, 0, None, None, None))
         update = jax.vmap(update, in_axes=(0, None, None))
         # every seed is judged on the same held-out episodes (and pinned starts, if given)
-        evaluate = jax.vmap(evaluate, in_axes=(0, None, None))
+        per_seed = jax.vmap(evaluate, in_axes=(0, None, None))
+        evaluate = lambda agent, key, init=None: per_seed(agent, key, init)
+
     # the online buffer and the collector are donated: a collection epoch updates them in place
     # instead of holding two copies (the buffer can be tens of GB with pixels)
     collect_jit = jax.jit(collect, static_argnums=3, donate_argnums=2)
