@@ -82,7 +82,9 @@ def compile_phases(cfg: config_lib.Config, num_seeds: int = 1) -> Phases:
     init = functools.partial(phases.init, p)
     if num_seeds > 1:
         # a recorded demo set is shared by the seeds; each seed's state holds it
-        init, empty_online = jax.vmap(init, in_axes=(0, None)), jax.vmap(empty_online)
+        init_seeds = jax.vmap(init, in_axes=(0, None))
+        init = lambda keys, demos=None: init_seeds(keys, demos)
+        empty_online = jax.vmap(empty_online)
         collect = jax.vmap(collect, in_axes=(0, 0, 0, None, None, None))
         update = jax.vmap(update, in_axes=(0, None, None))
         # every seed is judged on the same held-out episodes (and pinned starts, if given)
