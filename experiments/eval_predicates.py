@@ -36,7 +36,7 @@ import yaml
 
 from iil_jax import evaluate
 from iil_jax.envs import BatchEnv, EnvConfig, WindowInsertionEnv
-from iil_jax.installer import judge
+from iil_jax.installer import judge, perception
 from iil_jax.installer import predicates as P
 from iil_jax.installer.config import HUMAN_AIM, InstallerConfig
 from iil_jax.installer.expert import Installer
@@ -88,7 +88,9 @@ def _file(pilot: str) -> str:
 def save_rollout(path: Path, rec: dict) -> None:
     """The parts of an unaided rollout that judging needs, as one .npz."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    flat = {f"cues.{f.name}": getattr(rec["cues"], f.name) for f in dataclasses.fields(P.Cues)}
+    flat = {
+        f"cues.{f.name}": getattr(rec["cues"], f.name) for f in dataclasses.fields(perception.Cues)
+    }
     flat.update({f"hazard_kind.{k}": v for k, v in rec["hazard_kind"].items()})
     for k in ("live", "seated", "steps", "hazard", "max_contact_force"):
         flat[k] = rec[k]
@@ -100,7 +102,9 @@ def load_rollout(path: Path) -> dict:
         raise SystemExit(f"{path}: no saved rollout (run with --save-rollouts first)")
     z = dict(np.load(path))
     rec = {k: z[k] for k in ("live", "seated", "steps", "hazard", "max_contact_force")}
-    rec["cues"] = P.Cues(**{f.name: z[f"cues.{f.name}"] for f in dataclasses.fields(P.Cues)})
+    rec["cues"] = perception.Cues(
+        **{f.name: z[f"cues.{f.name}"] for f in dataclasses.fields(perception.Cues)}
+    )
     rec["hazard_kind"] = {
         k.split(".", 1)[1]: v for k, v in z.items() if k.startswith("hazard_kind.")
     }

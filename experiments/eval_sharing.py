@@ -32,6 +32,7 @@ import numpy as np
 
 from iil_jax.envs import BatchEnv, EnvConfig, SceneConfig, WindowInsertionEnv
 from iil_jax.installer import expert as E
+from iil_jax.installer import perception
 from iil_jax.installer import predicates as P
 from iil_jax.installer.rollouts import split_keys
 from iil_jax.installer.sharing import ControlSharing
@@ -49,13 +50,13 @@ def make_run(sharing: ControlSharing, num_steps: int):
     cfg, geom = sharing.cfg, sharing.geom
 
     def policy_expert(ss, keys, mem):
-        cues = P.observe(ss.env)
+        cues = perception.observe(ss.env)
         return jax.vmap(lambda c, k, m: E.expert_policy(cfg, geom, c, k, m))(cues, keys, mem)
 
     def run(key):
         key_reset, key_pol, key_loop = jax.random.split(key, 3)
         ss = sharing.reset(key_reset, enabled)
-        cues = P.observe(ss.env)
+        cues = perception.observe(ss.env)
         pol_mem = jax.vmap(lambda c, k: E.init_memory(cfg, geom, c, k))(
             cues, jax.random.split(key_pol, n)
         )
@@ -70,7 +71,7 @@ def make_run(sharing: ControlSharing, num_steps: int):
             # expert-policy simply re-reads the state next step (its phase logic is state-based)
             action = jnp.where(is_random[:, None], rand, exp_action)
             ss, out = sharing.step(ss, action)
-            new_cues = P.observe(ss.env)
+            new_cues = perception.observe(ss.env)
             fresh = jax.vmap(lambda c, k: E.init_memory(cfg, geom, c, k))(new_cues, k_init)
             pol_mem = where_worlds(out["done"], fresh, new_mem)
             m = out["metrics"]

@@ -162,7 +162,7 @@ def validate_tree(cfg: Any, path: str = "") -> None:
 # ----------------------------------------------------------------------------- the schema
 # Imported late so that `iil_jax.config`'s loader stays usable without the heavy modules.
 from iil_jax.agents import AGENT_CONFIGS, QCFQLConfig  # noqa: E402
-from iil_jax.envs.window_insertion import EnvConfig  # noqa: E402
+from iil_jax.envs.config import EnvConfig  # noqa: E402
 from iil_jax.installer.config import InstallerConfig  # noqa: E402
 
 # Table 2 of the paper: each method is an agent kind plus protocol switches.

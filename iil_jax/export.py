@@ -41,7 +41,7 @@ import numpy as np
 
 from iil_jax import config as config_lib
 from iil_jax.agents import AGENTS, FlowBCAgent, QCFQLAgent, SACAgent
-from iil_jax.envs.window_insertion import (
+from iil_jax.envs.config import (
     ACTION_DIM,
     CAMERAS,
     IMAGE_SHAPE,

@@ -24,12 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 from gymnasium import spaces
 
-from iil_jax.envs.window_insertion import (
-    EnvConfig,
-    InitialCondition,
-    State,
-    WindowInsertionEnv,
-)
+from iil_jax.envs.config import EnvConfig, InitialCondition
+from iil_jax.envs.window_insertion import State, WindowInsertionEnv
 
 ENV_ID = "iil_jax/WindowInsertion-v0"
 

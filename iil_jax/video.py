@@ -53,7 +53,7 @@ def make_drawer(cfg: config_lib.Config, size: int, chunk: int = 32):
     from mujoco import mjx
 
     from iil_jax.envs import render
-    from iil_jax.envs.window_insertion import CAMERAS
+    from iil_jax.envs.config import CAMERAS
 
     env = phases.protocol(cfg).env
     renderer = render.Renderer.build(env.mj_model, CAMERAS, size, size)

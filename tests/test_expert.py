@@ -12,6 +12,7 @@ import pytest
 
 from iil_jax.envs import BatchEnv, InitialCondition
 from iil_jax.installer import expert as E
+from iil_jax.installer import perception
 from iil_jax.installer import predicates as P
 from iil_jax.installer.config import HUMAN_AIM, InstallerConfig
 from iil_jax.installer.rollouts import evaluate_expert, expert_rollout, init_carry
@@ -92,7 +93,11 @@ def wedged(installer, jit_env):
         for i in range(gap_pushes + 12):
             state = step(state, STRAIGHT)
             force = installer.observe(state).surface_force
-            if i > gap_pushes and float(force[P.LEFT] + force[P.RIGHT]) > installer.cfg.wedge_force:
+            if (
+                i > gap_pushes
+                and float(force[perception.LEFT] + force[perception.RIGHT])
+                > installer.cfg.wedge_force
+            ):
                 break
         else:
             pytest.fail(f"yaw {yaw} deg: the panel never loaded its jambs")
@@ -189,7 +194,7 @@ def test_slow_steady_progress_in_contact_is_not_a_stall(installer):
     decide = jax.jit(lambda c, k, m: E.expert_policy(cfg, geom, c, k, m))
 
     def cues(depth):
-        return P.Cues(
+        return perception.Cues(
             tcp_pos=jnp.zeros(3), suction=jnp.ones(()),
             pos_err=jnp.array([depth - geom.full_depth, 0.0, 0.0]), rot_err=jnp.zeros(3),
             lin_vel=jnp.zeros(3), ang_vel=jnp.zeros(3), slip=jnp.zeros(3), slip_rot=jnp.zeros(3),
@@ -210,7 +215,7 @@ def test_slow_steady_progress_in_contact_is_not_a_stall(installer):
 
 def test_aim_errors_are_drawn_within_bounds(installer):
     cfg = dataclasses.replace(installer.cfg, **HUMAN_AIM)
-    c = P.cues_from_privileged(jnp.zeros(41))
+    c = perception.cues_from_privileged(jnp.zeros(41))
     mems = jax.vmap(lambda k: E.init_memory(cfg, installer.geom, c, k))(
         jax.random.split(jax.random.key(0), 512)
     )

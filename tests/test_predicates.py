@@ -12,9 +12,10 @@ import pytest
 
 from iil_jax.envs import PRIVILEGED_DIM, InitialCondition
 from iil_jax.envs.osc import quat_conj, quat_mul, quat_to_rotvec
+from iil_jax.installer import perception
 from iil_jax.installer import predicates as P
 from iil_jax.installer.config import InstallerConfig
-from iil_jax.installer.predicates import Cues
+from iil_jax.installer.perception import Cues
 
 CFG = InstallerConfig()
 STAGING_X = -0.09  # panel centre x error 30 mm before the buck face, approaching (60 mm jamb)
@@ -22,7 +23,7 @@ STAGING_X = -0.09  # panel centre x error 30 mm before the buck face, approachin
 
 @pytest.fixture(scope="module")
 def geom(env):
-    return P.Geometry.from_env(env)
+    return perception.Geometry.from_env(env)
 
 
 def cues(x=STAGING_X, lateral=(0.0, 0.0), rot_deg=(0.0, 0.0, 0.0), force=(0, 0, 0, 0, 0), **kw):
@@ -84,16 +85,16 @@ def test_invalid_config_names_the_key(key, value):
 
 def test_clearance_overlap_geometry(geom):
     half_gap = geom.opening_half - geom.half_width  # 1 mm per side
-    centred = P.clearance_overlap(geom, jnp.zeros(3), jnp.zeros(3))
+    centred = perception.clearance_overlap(geom, jnp.zeros(3), jnp.zeros(3))
     np.testing.assert_allclose(centred, -half_gap, atol=1e-7)
     roll = np.deg2rad(1.0)
-    rolled = P.clearance_overlap(geom, jnp.zeros(3), jnp.array([roll, 0.0, 0.0]))
+    rolled = perception.clearance_overlap(geom, jnp.zeros(3), jnp.array([roll, 0.0, 0.0]))
     expect = geom.half_width * (np.cos(roll) + np.sin(roll)) - geom.opening_half
     np.testing.assert_allclose(rolled, expect, atol=1e-7)  # 1 deg of roll: 3.4 mm too wide
     # a tilted panel's foremost corner leads its face by w/2 sin(yaw)
     c = cues(x=depth_x(-0.03), rot_deg=(0, 0, 5))
     np.testing.assert_allclose(
-        P.leading_depth(geom, c), -0.03 + 0.25 * np.sin(np.deg2rad(5)), atol=2e-4
+        perception.leading_depth(geom, c), -0.03 + 0.25 * np.sin(np.deg2rad(5)), atol=2e-4
     )
 
 
@@ -104,8 +105,8 @@ def test_privileged_vector_decodes_to_the_true_task_state(env, jit_env):
     init = InitialCondition.make(pos_offset=(0.001, -0.002, 0.003), rot_offset_deg=(1, -2, 3))
     state = step(reset(jax.random.key(0), init), jnp.array([0.2, 0, 0, 0, 0, 0, 1.0]))
     assert "privileged" not in state.obs and state.info["privileged"].shape == (PRIVILEGED_DIM,)
-    c = P.observe(state)
-    chex.assert_trees_all_equal(c, P.cues_from_privileged(state.info["privileged"]))
+    c = perception.observe(state)
+    chex.assert_trees_all_equal(c, perception.cues_from_privileged(state.info["privileged"]))
     pa = env.info.panel_qpos_adr
     np.testing.assert_allclose(
         c.pos_err, state.data.qpos[pa : pa + 3] - env.info.seat_pos, atol=1e-6
@@ -113,7 +114,7 @@ def test_privileged_vector_decodes_to_the_true_task_state(env, jit_env):
     rot = quat_to_rotvec(quat_mul(state.data.qpos[pa + 3 : pa + 7], quat_conj(env.info.seat_quat)))
     np.testing.assert_allclose(c.rot_err, rot, atol=1e-5)
     np.testing.assert_allclose(
-        c.depth(P.Geometry.from_env(env)), state.metrics["env/insertion_depth"], atol=1e-6
+        c.depth(perception.Geometry.from_env(env)), state.metrics["env/insertion_depth"], atol=1e-6
     )
     np.testing.assert_allclose(
         jnp.max(c.surface_force), state.metrics["env/max_contact_force"], rtol=1e-4, atol=1e-3
@@ -126,8 +127,8 @@ def test_privileged_vector_decodes_to_the_true_task_state(env, jit_env):
     # a batch (leading axis) decodes world by world
     start = reset(jax.random.key(0), init)
     both = jnp.stack([start.info["privileged"], state.info["privileged"]])
-    batch = P.observe(state.replace(info={**state.info, "privileged": both}))
-    want = jax.tree.map(lambda *x: jnp.stack(x), P.observe(start), c)
+    batch = perception.observe(state.replace(info={**state.info, "privileged": both}))
+    want = jax.tree.map(lambda *x: jnp.stack(x), perception.observe(start), c)
     chex.assert_trees_all_equal(batch, want)
 
 

@@ -13,7 +13,7 @@ import pytest
 from mujoco import mjx
 
 from iil_jax.envs import BatchEnv, EnvConfig, WindowInsertionEnv, render, scene
-from iil_jax.envs.window_insertion import IMAGE_SHAPE, PROPRIO_DIM
+from iil_jax.envs.config import IMAGE_SHAPE, PROPRIO_DIM
 
 GEOMGROUP = np.array([1, 1, 1, 0, 0, 0], np.uint8)  # the renderer's default groups 0-2
 

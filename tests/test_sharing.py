@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from iil_jax.envs.window_insertion import PROPRIO_DIM, STATE_DIM, State
+from iil_jax.installer import perception
 from iil_jax.installer import predicates as P
 from iil_jax.installer.expert import Installer
 from iil_jax.installer.sharing import ChunkQueue, ControlSharing, next_chunk_action
@@ -30,7 +31,9 @@ class KinematicBatchEnv:
     overhangs the opening cannot pass the buck face: the panel binds there with 150 N on the left
     jamb. The stop holds it at full depth. Success: seated, slow and centred."""
 
-    def __init__(self, geom: P.Geometry, num_envs: int, lateral=(0.0, 0.0), rot_deg=(0, 0, 0)):
+    def __init__(
+        self, geom: perception.Geometry, num_envs: int, lateral=(0.0, 0.0), rot_deg=(0, 0, 0)
+    ):
         self.geom = geom
         self.num_envs = num_envs
         self.start_pos = jnp.array([-0.09, *lateral], jnp.float32)
@@ -85,7 +88,7 @@ class KinematicBatchEnv:
         pos, rot = s.data["pos"], s.data["rot"]
         new_rot = rot + a[3:6] * DEG5
         new_pos = pos + a[:3] * g.max_delta_pos
-        corners = P.panel_corners(g, new_pos, new_rot)
+        corners = perception.panel_corners(g, new_pos, new_rot)
         overhang = jnp.max(jnp.abs(corners[:, 1:]), axis=1) - g.opening_half
         corner_depth = corners[:, 0] + g.half_thickness
         bound = jnp.any((overhang > 0.0) & (corner_depth > 0.0)) & (new_pos[0] > pos[0])

@@ -12,7 +12,7 @@ import pytest
 from iil_jax import checkpoint
 from iil_jax import config as config_lib
 from iil_jax.data import replay
-from iil_jax.envs.window_insertion import IMAGE_SHAPE
+from iil_jax.envs.config import IMAGE_SHAPE
 from tests.test_train import assert_rows_finite, run_main
 
 BC_STEPS, UPDATES = 4, 2

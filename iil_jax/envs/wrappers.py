@@ -26,7 +26,8 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from iil_jax.envs.window_insertion import InitialCondition, State, WindowInsertionEnv
+from iil_jax.envs.config import InitialCondition
+from iil_jax.envs.window_insertion import State, WindowInsertionEnv
 from iil_jax.pytree import where_worlds
 
 

@@ -2,7 +2,8 @@
 predicates it watches, and the control-sharing wrapper that lets it take over from the agent.
 
     config.py      InstallerConfig (every threshold) and HUMAN_AIM
-    predicates.py  cues (what the installer sees), the five predicates, hazards
+    perception.py  Geometry and Cues: what the installer sees, and the geometry it judges by
+    predicates.py  the five takeover predicates and the hazards, over those cues
     expert.py      the expert: align, insert, seat; retract, pivot left/right, wiggle
     rollouts.py    batched expert rollouts (demonstrations) and evaluation, one program each
     sharing.py     ControlSharing over a BatchEnv, and the action-chunk queue
@@ -17,7 +18,8 @@ from iil_jax.installer.expert import (
     expert_policy,
     init_expert,
 )
-from iil_jax.installer.predicates import HAZARDS, PREDICATES, Cues, WatchMemory
+from iil_jax.installer.perception import Cues, Geometry
+from iil_jax.installer.predicates import HAZARDS, PREDICATES, WatchMemory
 from iil_jax.installer.rollouts import evaluate_expert, expert_rollout, init_carry
 from iil_jax.installer.sharing import ChunkQueue, ControlSharing, SharingState, next_chunk_action
 
@@ -30,6 +32,7 @@ __all__ = [
     "ControlSharing",
     "Cues",
     "ExpertMemory",
+    "Geometry",
     "Installer",
     "InstallerConfig",
     "SharingState",

@@ -34,9 +34,10 @@ import jax.numpy as jnp
 from flax import struct
 
 from iil_jax.envs.window_insertion import State, WindowInsertionEnv
+from iil_jax.installer import perception
 from iil_jax.installer import predicates as P
 from iil_jax.installer.config import InstallerConfig
-from iil_jax.installer.predicates import Cues, Geometry
+from iil_jax.installer.perception import Cues, Geometry
 
 PHASES = ("align", "insert", "seat", "retract", "pivot", "wiggle")
 ALIGN, INSERT, SEAT, RETRACT, PIVOT, WIGGLE = range(len(PHASES))
@@ -67,7 +68,7 @@ class Installer:
         return cls(env=env, cfg=cfg, geom=Geometry.from_env(env))
 
     def observe(self, state: State) -> Cues:
-        return P.observe(state)
+        return perception.observe(state)
 
 
 @struct.dataclass
@@ -177,7 +178,7 @@ def square(
     """Close enough to square (by the expert's aim) to keep pushing: a panel pushed while off by
     more jams or levers itself over the jamb edge instead of sliding."""
     lat = jnp.max(jnp.abs(cues.pos_err[1:] - aim_pos[1:]))
-    tilt = P.tilt_deg(cues.rot_err - aim_rot)
+    tilt = perception.tilt_deg(cues.rot_err - aim_rot)
     return (lat < cfg.push_lateral) & (tilt < cfg.push_tilt_deg + slack_deg)
 
 
@@ -185,7 +186,7 @@ def ready_to_insert(
     cfg: InstallerConfig, geom: Geometry, cues: Cues, mem: ExpertMemory
 ) -> jax.Array:
     """Aligning, squared up (by its aim) and at rest at the standoff: the next step would push."""
-    lead = P.leading_depth(geom, cues)
+    lead = perception.leading_depth(geom, cues)
     at_standoff = jnp.abs(lead + cfg.standoff) < STANDOFF_TOL
     return (mem.phase == ALIGN) & aligned(cfg, cues, mem.aim_pos, mem.aim_rot) & at_standoff
 
@@ -196,14 +197,14 @@ def _phase_actions(
     """The action (7,) of every phase, ``[len(PHASES), 7]``, for the memory `mem` of the phase
     just decided (align, insert, seat, retract, pivot, wiggle, in `PHASES` order)."""
     depth, full = cues.depth(geom), geom.full_depth
-    lead = P.leading_depth(geom, cues)
+    lead = perception.leading_depth(geom, cues)
     gain = cfg.align_gain
     axis_vec = jax.nn.one_hot(mem.pivot_axis, 3)
     to = lambda target, limit: jnp.clip(gain * (target - depth), -limit, limit)
     # align: square up where it is (a 5 deg panel sweeps 22 mm of the 50 mm staging gap), then
     # close in to the standoff once the corners cannot reach the buck on the way
     aim_pos, aim_rot = mem.aim_pos, mem.aim_rot
-    tilt = P.tilt_deg(cues.rot_err - aim_rot)
+    tilt = perception.tilt_deg(cues.rot_err - aim_rot)
     closing = jnp.clip(gain * (-cfg.standoff - lead), -APPROACH_SPEED, APPROACH_SPEED)
     approach = jnp.where(tilt < APPROACH_TILT_DEG, closing, 0.0)
     align_act = servo(cfg, geom, cues, approach, aim_rot, aim_pos)
@@ -260,13 +261,13 @@ def expert_policy(
     ) & short
 
     # the foremost corner, not the face centre, must stop short of the buck
-    lead = P.leading_depth(geom, cues)
+    lead = perception.leading_depth(geom, cues)
 
     # ---- transitions (decided on the current observation, then acted on)
     start_insert = ready_to_insert(cfg, geom, cues, mem) & allow_insert
     to_seat = (phase == INSERT) & (depth > full - cfg.seat_zone)
     bounced = (phase == SEAT) & (depth < full - 2 * cfg.seat_zone)
-    believed_overlap = P.clearance_overlap(
+    believed_overlap = perception.clearance_overlap(
         geom, cues.pos_err - mem.aim_pos, cues.rot_err - mem.aim_rot
     )
     # knocked off square before entry: the panel hit the buck within the step (the end-of-step
@@ -333,7 +334,7 @@ def force_recovery(
     """Puts the expert into a recovery (the watcher saw a stall/wedge): retract, pivot to a
     random side, wiggle, push on. Outside the opening it squares the panel up again instead."""
     depth = cues.depth(geom)
-    lead = P.leading_depth(geom, cues)
+    lead = perception.leading_depth(geom, cues)
     inside = depth > 0.0
     return mem.replace(
         phase=jnp.where(inside, RETRACT, ALIGN).astype(jnp.int32),

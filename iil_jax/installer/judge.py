@@ -35,9 +35,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from iil_jax.envs.window_insertion import ACTION_DIM, State
+from iil_jax.envs.config import ACTION_DIM
+from iil_jax.envs.window_insertion import State
 from iil_jax.envs.wrappers import BatchEnv
 from iil_jax.installer import expert as E
+from iil_jax.installer import perception
 from iil_jax.installer import predicates as P
 from iil_jax.installer.config import InstallerConfig
 from iil_jax.installer.sharing import ChunkQueue, ControlSharing, next_chunk_action
@@ -61,12 +63,12 @@ def expert_pilot(installer: E.Installer, action_noise: float = 0.0) -> Pilot:
     cfg, geom = installer.cfg, installer.geom
 
     def init(key, state):
-        cues = P.observe(state)
+        cues = perception.observe(state)
         keys = jax.random.split(key, cues.suction.shape[0])
         return jax.vmap(lambda c, k: E.init_memory(cfg, geom, c, k))(cues, keys)
 
     def act(mem, state, key):
-        cues = P.observe(state)
+        cues = perception.observe(state)
         key_act, key_noise = jax.random.split(key)
         keys = jax.random.split(key_act, cues.suction.shape[0])
         action, mem = jax.vmap(lambda c, k, m: E.expert_policy(cfg, geom, c, k, m))(cues, keys, mem)
@@ -134,7 +136,7 @@ def unaided_rollout(
     def body(loop, key):
         state, carry, live, seated = loop
         key_act, key_restart = jax.random.split(key)
-        cues = P.observe(state)
+        cues = perception.observe(state)
         action, carry = pilot.act(carry, state, key_act)
         nxt = batch_env.step(state, action)
         hazard = P.hazards(cfg, nxt.metrics, state.info["attached"])
@@ -158,7 +160,7 @@ def unaided_rollout(
 
 
 def replay_predicates(
-    cfg: InstallerConfig, geom: P.Geometry, cues: P.Cues, live: jax.Array
+    cfg: InstallerConfig, geom: perception.Geometry, cues: perception.Cues, live: jax.Array
 ) -> dict[str, jax.Array]:
     """Every predicate of `cfg` on recorded cues (leaves (T, B, ...)), as the watcher of
     `ControlSharing` would have evaluated them step by step: {name: (T, B) bool}, False where

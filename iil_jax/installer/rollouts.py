@@ -19,7 +19,7 @@ from flax import struct
 
 from iil_jax.envs.window_insertion import State
 from iil_jax.envs.wrappers import BatchEnv, resolve_batch_mode
-from iil_jax.installer import predicates as P
+from iil_jax.installer import perception
 from iil_jax.installer.expert import (
     PHASES,
     PIVOT,
@@ -56,7 +56,7 @@ class ExpertCarry:
 
 
 def _init_memories(installer: Installer, state: State, keys: jax.Array) -> ExpertMemory:
-    cues = P.observe(state)
+    cues = perception.observe(state)
     return jax.vmap(lambda c, k: init_memory(installer.cfg, installer.geom, c, k))(cues, keys)
 
 
@@ -81,7 +81,7 @@ def expert_step(
     (B,) bool, pivot_dir (B,)."""
     cfg, geom = installer.cfg, installer.geom
     keys, key_act, key_init = split_keys(carry.keys, 3)
-    cues = P.observe(carry.state)
+    cues = perception.observe(carry.state)
     act = lambda c, k, m: expert_policy(cfg, geom, c, k, m)
     action, memory = jax.vmap(act)(cues, key_act, carry.memory)
     nxt = batch_env.step(carry.state, action)

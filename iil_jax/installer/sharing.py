@@ -41,6 +41,7 @@ from flax import struct
 from iil_jax.envs.window_insertion import State
 from iil_jax.envs.wrappers import BatchEnv
 from iil_jax.installer import expert as E
+from iil_jax.installer import perception
 from iil_jax.installer import predicates as P
 from iil_jax.installer.rollouts import split_keys
 from iil_jax.pytree import where_worlds
@@ -95,7 +96,7 @@ class ControlSharing:
         self.num_envs = batch_env.num_envs
 
     # ------------------------------------------------------------------ helpers (batched)
-    def _fired(self, cues: P.Cues, watch: P.WatchMemory) -> dict[str, jax.Array]:
+    def _fired(self, cues: perception.Cues, watch: P.WatchMemory) -> dict[str, jax.Array]:
         return jax.vmap(lambda c, w: P.evaluate(self.cfg, self.geom, c, w))(cues, watch)
 
     def _decide(
@@ -105,7 +106,7 @@ class ControlSharing:
         segment_steps: jax.Array,
         trigger: jax.Array,
         expert_mem: E.ExpertMemory,
-        cues: P.Cues,
+        cues: perception.Cues,
         keys: jax.Array,
         enabled: jax.Array,
         inside_start: jax.Array,
@@ -148,7 +149,7 @@ class ControlSharing:
         n = self.num_envs
         enabled = jnp.ones((n,), bool) if enabled is None else jnp.asarray(enabled, bool)
         state = self.batch_env.reset(key_env)
-        cues = P.observe(state)
+        cues = perception.observe(state)
         watch = jax.vmap(lambda c: P.init_memory(self.cfg, self.geom, c))(cues)
         expert_mem = jax.vmap(lambda c, k: E.init_memory(self.cfg, self.geom, c, k))(
             cues, jax.random.split(key_mem, n)
@@ -202,7 +203,7 @@ class ControlSharing:
         intervened, next_obs), "agent_must_replan": (B,), "metrics": {installer/...: (B,)}}."""
         cfg, geom = self.cfg, self.geom
         keys, key_act, key_init, key_decide = split_keys(ss.keys, 4)
-        cues = P.observe(ss.env)
+        cues = perception.observe(ss.env)
         fired_now = self._fired(cues, ss.watch)
 
         # the installer acts on the same observation; its memory advances only while it drives
@@ -219,7 +220,7 @@ class ControlSharing:
         hazard_count = sum(h.astype(jnp.int32) for h in hazard.values())
 
         # history: record the step's observation; restart it where the world was reset
-        new_cues = P.observe(nxt)
+        new_cues = perception.observe(nxt)
         upd = jax.vmap(lambda w, c: P.update_memory(cfg, geom, w, c))(ss.watch, new_cues)
         fresh = jax.vmap(lambda c: P.init_memory(cfg, geom, c))(new_cues)
         watch = where_worlds(ended, fresh, upd)
