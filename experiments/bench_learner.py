@@ -80,15 +80,15 @@ def random_buffer(key: jax.Array, args: argparse.Namespace) -> replay.ReplayBuff
     obs = random_obs(key_obs, shape, args)
     ends = jax.random.uniform(key_end, shape) < 0.01
     success = jax.random.uniform(key_kind, shape) < 0.5  # half the ends are time-outs
-    history = {
-        "obs": obs,
-        "next_obs": obs,
-        "action": jax.random.uniform(key_act, (*shape, args.act_dim), minval=-1, maxval=1),
-        "reward": (jax.random.uniform(key_rew, shape) < 0.01).astype(jnp.float32),
-        "terminated": ends & success,
-        "truncated": ends & ~success,
-        "intervened": jnp.zeros(shape, bool),
-    }
+    history = replay.transition(
+        observations=obs,
+        actions=jax.random.uniform(key_act, (*shape, args.act_dim), minval=-1, maxval=1),
+        rewards=(jax.random.uniform(key_rew, shape) < 0.01).astype(jnp.float32),
+        terminated=ends & success,
+        truncated=ends & ~success,
+        intervened=jnp.zeros(shape, bool),
+        next_observations=obs,
+    )
     buffer = replay.init(jax.tree.map(lambda x: x[0], history), args.capacity)
     return jax.jit(replay.insert_sequence)(buffer, history)
 

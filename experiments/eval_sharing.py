@@ -77,7 +77,7 @@ def make_run(sharing: ControlSharing, num_steps: int):
             m = out["metrics"]
             rec = {
                 "done": out["done"],
-                "reward": out["transition"]["reward"],
+                "reward": out["transition"]["rewards"],
                 "intervened": out["transition"]["intervened"],
                 **{k: m[k] for k in m if not k.startswith("installer/episode/")},
                 "episode_takeover_s": m["installer/episode/takeover_s"],

@@ -46,7 +46,10 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-FORMAT_VERSION = 2  # 1 kept the agent and the rest of the state as two items
+FORMAT_VERSION = 3  # 1 kept the agent and the rest of the state as two items
+# formats whose agent this version still reads (evaluate, export): 2 differs from 3 only in the
+# replay buffers' field names (obs/action/reward, now observations/actions/rewards)
+AGENT_FORMATS = (2, FORMAT_VERSION)
 CHECKPOINT_DIR = "checkpoints"
 POLICY_FORMAT = "iil_jax.policy/2"  # 1 held the whole agent
 POLICY_META = "meta.json"
@@ -157,8 +160,10 @@ def latest_step(root: Path, step: int | None = None) -> int:
     return step
 
 
-def read_meta(path: str | Path, step: int | None = None) -> dict[str, Any]:
-    """The JSON metadata of the latest (or given) checkpoint under `path`."""
+def read_meta(path: str | Path, step: int | None = None, agent_only: bool = False) -> dict:
+    """The JSON metadata of the latest (or given) checkpoint under `path`. A checkpoint of
+    another format is refused, unless `agent_only` (its agent alone is to be read) and the
+    format's agent is still readable (`AGENT_FORMATS`)."""
     import orbax.checkpoint as ocp
 
     root, step = locate(path, step)
@@ -168,10 +173,17 @@ def read_meta(path: str | Path, step: int | None = None) -> dict[str, Any]:
         meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
     except Exception as e:
         raise CheckpointError(f"{root / str(step)}: metadata unreadable ({e})") from e
-    if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
+    version = meta.get("format_version") if isinstance(meta, dict) else None
+    if version != FORMAT_VERSION and not (agent_only and version in AGENT_FORMATS):
+        hint = (
+            f" (its agent still loads for python -m iil_jax.evaluate and export; a run resumes "
+            f"from format {FORMAT_VERSION} only)"
+            if version in AGENT_FORMATS
+            else ""
+        )
         raise CheckpointError(
-            f"{root / str(step)}: checkpoint format {meta.get('format_version')!r}, this version "
-            f"of iil_jax reads format {FORMAT_VERSION}"
+            f"{root / str(step)}: checkpoint format {version!r}, this version of iil_jax reads "
+            f"format {FORMAT_VERSION}{hint}"
         )
     return meta
 
@@ -243,7 +255,7 @@ def _restore_state(path: str | Path, abstract: Any, step: int | None, part: bool
 
     root, step = locate(path, step)
     step = latest_step(root, step)
-    meta = read_meta(root, step)
+    meta = read_meta(root, step, agent_only=part)
     mngr = manager(root, read_only=True)
     where = root / str(step)
     try:
@@ -287,7 +299,7 @@ def restore_agent(path: str | Path, step: int | None = None) -> tuple[Any, Any]:
     With a seed sweep the agent carries a leading seed axis; `meta['seeds']` names them."""
     from iil_jax import config as config_lib
 
-    meta = read_meta(path, step)
+    meta = read_meta(path, step, agent_only=True)
     try:
         cfg = config_lib.build_config(meta["config"])
     except (KeyError, config_lib.ConfigError) as e:

@@ -97,7 +97,7 @@ def restore_source(
         seeds = [seed if seed is not None else meta.get("config", {}).get("train", {}).get("seed")]
     else:
         step = _step_of(source, step)
-        meta = checkpoint.read_meta(source, step)
+        meta = checkpoint.read_meta(source, step, agent_only=True)
         seeds = list(meta.get("seeds", [0]))
     if seed_index is not None and not 0 <= seed_index < len(seeds):
         raise config_lib.ConfigError(

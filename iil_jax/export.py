@@ -493,7 +493,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         cfg, agent = restore_agent(args.source)
-        meta = read_meta(args.source)
+        meta = read_meta(args.source, agent_only=True)
         seeds, i = meta.get("seeds", [cfg.train.seed]), args.seed_index or 0
         source = Path(args.source).absolute()  # a run dir, its checkpoints/ or one step's
         run = source.parents[1] if source.parent.name == "checkpoints" else source

@@ -100,7 +100,7 @@ def test_partial_and_corrupt_checkpoints_fail_clearly(tmp_path):
         ckpt.restore(tmp_path, _abstract(state))
 
 
-@pytest.mark.parametrize("version", [1, 99])  # 1: agent and state as two items (before 2)
+@pytest.mark.parametrize("version", [1, 2, 99])  # 1: agent and state as two items
 def test_other_format_versions_are_refused(tmp_path, version):
     mngr = ckpt.manager(tmp_path / "checkpoints")
     mngr.save(
@@ -111,8 +111,11 @@ def test_other_format_versions_are_refused(tmp_path, version):
         ),
     )
     mngr.wait_until_finished()
-    with pytest.raises(ckpt.CheckpointError, match=f"format {version}.*reads format 2"):
+    with pytest.raises(ckpt.CheckpointError, match=f"format {version}.*reads format 3"):
         ckpt.read_meta(tmp_path)
+    if version not in ckpt.AGENT_FORMATS:
+        with pytest.raises(ckpt.CheckpointError, match=f"format {version}"):
+            ckpt.read_meta(tmp_path, agent_only=True)
 
 
 def test_a_step_directory_names_its_step(tmp_path):
@@ -240,6 +243,22 @@ def test_every_agent_kind_keeps_what_it_acts_with(overrides, kept, tmp_path):
     obs = jax.tree.map(lambda x: jnp.linspace(-1, 1, x.size).reshape(x.shape), example)
     key = jax.random.key(5)
     np.testing.assert_array_equal(_act(loaded, obs, key), _act(agent, obs, key))
+
+
+def test_a_format_2_run_still_gives_its_agent_but_does_not_resume(policy, tmp_path):
+    """Format 2 differs from 3 in the replay buffers' field names only: its agent restores for
+    evaluation and export, while a resume is refused with a message that says so."""
+    cfg, agent, example = policy
+    state = {"agent": agent, "buffer": {"obs": jnp.zeros((4, 3))}, "epoch": jnp.int32(2)}
+    meta = {"config": config_lib.to_dict(cfg), "seeds": [0], "format_version": 2}
+    _save(tmp_path / "checkpoints", state, epoch=2, meta=meta)
+    with pytest.raises(ckpt.CheckpointError, match=r"format 2.*agent still loads.*resumes"):
+        ckpt.restore(tmp_path, _abstract({**state, "buffer": {"observations": jnp.zeros((4, 3))}}))
+    restored_cfg, restored = ckpt.restore_agent(tmp_path)
+    assert restored_cfg == cfg
+    obs = jax.tree.map(lambda x: jnp.linspace(-1, 1, x.size).reshape(x.shape), example)
+    key = jax.random.key(2)
+    np.testing.assert_array_equal(_act(restored, obs, key), _act(agent, obs, key))
 
 
 def test_policy_save_refuses_a_sweep_and_foreign_directories(policy, tmp_path):

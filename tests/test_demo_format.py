@@ -65,8 +65,8 @@ def test_round_trip(saved):
 def test_transitions_for_the_replay_buffer(saved):
     path, eps = saved
     tr = D.load(path).to_transitions()
-    assert tr["action"].shape == (15, 1, 7) and tr["obs"]["state"].shape == (15, 1, 41)
-    nxt = tr["next_obs"]["state"][:, 0]
+    assert tr["actions"].shape == (15, 1, 7) and tr["observations"]["state"].shape == (15, 1, 41)
+    nxt = tr["next_observations"]["state"][:, 0]
     # inside an episode the successor is the next stored step; at its end, the final obs
     np.testing.assert_array_equal(nxt[0], eps[0].obs["state"][1])
     np.testing.assert_array_equal(nxt[4], eps[0].final_obs["state"])
@@ -177,10 +177,10 @@ def test_episodes_from_rollout_keeps_complete_successes():
     done[5, 1] = success[5, 1] = True
     obs = np.arange(t_len * n, dtype=np.float32).reshape(t_len, n, 1) * np.ones(41, np.float32)
     rec = {
-        "obs": {"state": obs},
-        "next_obs": {"state": obs + 0.5},
-        "action": np.zeros((t_len, n, 7), np.float32),
-        "reward": success.astype(np.float32),
+        "observations": {"state": obs},
+        "next_observations": {"state": obs + 0.5},
+        "actions": np.zeros((t_len, n, 7), np.float32),
+        "rewards": success.astype(np.float32),
         "terminated": success,
         "truncated": done & ~success,
         "done": done,

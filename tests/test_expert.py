@@ -238,7 +238,7 @@ def test_expert_rollout_on_a_kinematic_batch(installer):
     carry, rec = roll(carry)
     carry, _ = roll(carry)  # second round: same program, no retrace
     chex.assert_tree_all_finite(rec)
-    chex.assert_shape(rec["action"], (40, 3, 7))
+    chex.assert_shape(rec["actions"], (40, 3, 7))
     done = np.asarray(rec["done"])
     assert done.sum() >= 3 and np.asarray(rec["success"])[done].all()
     # right after an episode ends, the expert starts aligning afresh

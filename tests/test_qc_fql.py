@@ -55,7 +55,7 @@ def test_chunked_target_matches_python_loop(buffer_and_history):
     buffer, history = buffer_and_history
     horizon, sampler_gamma = 4, 0.5  # the agent must use its own discount, not the sampler's
     config = tiny_config(horizon=horizon, discount=0.9, num_critics=3, q_agg="min")
-    steps, rows, num_envs = history["reward"].shape[0], buffer.rows, buffer.num_envs
+    steps, rows, num_envs = history["rewards"].shape[0], buffer.rows, buffer.num_envs
     ages, envs = (a.ravel() for a in np.meshgrid(np.arange(rows), np.arange(num_envs)))
     gather = jax.jit(replay.gather_chunks, static_argnums=(3, 4))
     batch = gather(buffer, jnp.asarray(ages), jnp.asarray(envs), horizon, sampler_gamma)
@@ -79,7 +79,7 @@ def test_chunked_target_matches_python_loop(buffer_and_history):
         ret = sum(0.9**k * ref["rewards"][k] for k in range(horizon))
         expected = ret
         if ref["masks"][-1]:  # no success inside the chunk: bootstrap (time-outs included)
-            next_obs = {"state": jnp.asarray(ref["next_obs"])[None]}
+            next_obs = {"state": jnp.asarray(ref["next_observations"])[None]}
             qs = critic_apply({"params": target_params}, next_obs, next_actions[n][None])
             expected += 0.9**horizon * float(jnp.min(qs))
         np.testing.assert_allclose(float(target[n]), expected, rtol=1e-5, atol=1e-5)
@@ -257,10 +257,10 @@ def test_pixel_observations_update():
         "side": rng.integers(0, 256, (steps, num_envs, size, size, 3), dtype=np.uint8),
     }
     history = {
-        "obs": obs,
-        "next_obs": obs,
-        "action": rng.uniform(-1, 1, (steps, num_envs, 7)).astype(np.float32),
-        "reward": np.zeros((steps, num_envs), np.float32),
+        "observations": obs,
+        "next_observations": obs,
+        "actions": rng.uniform(-1, 1, (steps, num_envs, 7)).astype(np.float32),
+        "rewards": np.zeros((steps, num_envs), np.float32),
         "terminated": np.zeros((steps, num_envs), bool),
         "truncated": np.arange(steps)[:, None].repeat(num_envs, 1) == 5,
         "intervened": np.zeros((steps, num_envs), bool),

@@ -26,13 +26,13 @@ def make_history(num_envs: int, steps: int, seed: int, p_term: float = 0.1, p_tr
     next_obs = obs.copy()
     next_obs[..., 0] += 0.5
     return {
-        "obs": {"state": obs},
-        "action": np.stack([time, episode.astype(np.float32)], -1),
-        "reward": rng.normal(size=(steps, num_envs)).astype(np.float32),
+        "observations": {"state": obs},
+        "actions": np.stack([time, episode.astype(np.float32)], -1),
+        "rewards": rng.normal(size=(steps, num_envs)).astype(np.float32),
         "terminated": term,
         "truncated": trunc,
         "intervened": rng.random((steps, num_envs)) < 0.3,
-        "next_obs": {"state": next_obs},
+        "next_observations": {"state": next_obs},
     }
 
 
@@ -43,14 +43,14 @@ def step_of(history, t):
 def fill(history, capacity, final_capacity=None):
     buffer = replay.init(step_of(history, 0), capacity, final_capacity)
     insert = jax.jit(replay.insert)
-    for t in range(history["reward"].shape[0]):
+    for t in range(history["rewards"].shape[0]):
         buffer = insert(buffer, step_of(history, t))
     return buffer
 
 
 def reference_chunk(history, env, t, horizon, gamma, rows, final_capacity):
     """Plain-Python chunk starting at absolute time t of env (the spec the sampler must meet)."""
-    total = history["reward"].shape[0]
+    total = history["rewards"].shape[0]
     term, trunc = history["terminated"][:, env], history["truncated"][:, env]
     ends = [i for i in range(total) if term[i] or trunc[i]]
     out = {"valid": [], "masks": [], "rewards": [], "actions": [], "intervened": []}
@@ -59,7 +59,7 @@ def reference_chunk(history, env, t, horizon, gamma, rows, final_capacity):
         i = t + k
         valid = (i < total) and not ended
         if valid:
-            r = float(history["reward"][i, env])
+            r = float(history["rewards"][i, env])
             ret += gamma**k * r
             terminated = terminated or bool(term[i])
             if term[i] or trunc[i]:
@@ -67,17 +67,22 @@ def reference_chunk(history, env, t, horizon, gamma, rows, final_capacity):
         out["valid"].append(float(valid))
         out["masks"].append(0.0 if terminated else 1.0)
         out["rewards"].append(r if valid else 0.0)
-        out["actions"].append(history["action"][i, env] if valid else None)
+        out["actions"].append(history["actions"][i, env] if valid else None)
         out["intervened"].append(float(valid and history["intervened"][i, env]))
     out["returns"] = ret
     if ended:
         survives = end_time in ends[-final_capacity:]
         out["next_valid"] = float(terminated or survives)
-        out["next_obs"] = history["next_obs"]["state"][end_time, env] if survives else None
+        out["next_observations"] = (
+            history["next_observations"]["state"][end_time, env] if survives else None
+        )
     elif t + horizon < total:
-        out["next_valid"], out["next_obs"] = 1.0, history["obs"]["state"][t + horizon, env]
+        out["next_valid"], out["next_observations"] = (
+            1.0,
+            history["observations"]["state"][t + horizon, env],
+        )
     else:
-        out["next_valid"], out["next_obs"] = 0.0, None
+        out["next_valid"], out["next_observations"] = 0.0, None
     out["bootstrap"] = out["valid"][-1] * out["masks"][-1] * out["next_valid"]
     return out
 
@@ -100,7 +105,7 @@ def test_chunks_match_python_loop(horizon, final_capacity):
         t = steps - 1 - age
         ref = reference_chunk(history, env, t, horizon, gamma, rows, f_cap)
         np.testing.assert_allclose(
-            batch["observations"]["state"][n], history["obs"]["state"][t, env]
+            batch["observations"]["state"][n], history["observations"]["state"][t, env]
         )
         for key in ("valid", "masks", "rewards", "intervened"):
             np.testing.assert_allclose(batch[key][n], ref[key], atol=1e-6, err_msg=key)
@@ -110,14 +115,16 @@ def test_chunks_match_python_loop(horizon, final_capacity):
         for k, action in enumerate(ref["actions"]):
             if action is not None:
                 np.testing.assert_allclose(chunk[k], action)
-        if ref["next_obs"] is not None:
-            np.testing.assert_allclose(batch["next_observations"]["state"][n], ref["next_obs"])
+        if ref["next_observations"] is not None:
+            np.testing.assert_allclose(
+                batch["next_observations"]["state"][n], ref["next_observations"]
+            )
         saw["end_inside"] += ref["valid"][-1] == 0 and t + horizon <= steps
         saw["terminated"] += ref["masks"][-1] == 0
         saw["truncated_bootstrap"] += (
             ref["bootstrap"] == 1
-            and ref["next_obs"] is not None
-            and (ref["next_obs"][0] % 1 == 0.5)
+            and ref["next_observations"] is not None
+            and (ref["next_observations"][0] % 1 == 0.5)
         )
         saw["stale"] += ref["next_valid"] == 0 and t + horizon < steps
     # The random history must actually exercise the interesting cases.
@@ -138,7 +145,8 @@ def test_insert_wraps_around():
     for age in range(rows):
         row = (steps - 1 - age) % rows
         np.testing.assert_allclose(
-            buffer.data["obs"]["state"][row], history["obs"]["state"][steps - 1 - age]
+            buffer.data["observations"]["state"][row],
+            history["observations"]["state"][steps - 1 - age],
         )
         assert int(buffer.stamp[row]) == steps - 1 - age
 
@@ -172,18 +180,18 @@ def test_sampling_never_crosses_episodes_unmarked():
 def test_uint8_images_stored_once():
     num_envs, capacity, size = 2, 2 * 64, 16
     example = {
-        "obs": {
+        "observations": {
             "proprio": jnp.zeros((num_envs, 18)),
             "wrist": jnp.zeros((num_envs, size, size, 3), jnp.uint8),
             "side": jnp.zeros((num_envs, size, size, 3), jnp.uint8),
         },
-        "action": jnp.zeros((num_envs, 7)),
-        "reward": jnp.zeros(num_envs),
+        "actions": jnp.zeros((num_envs, 7)),
+        "rewards": jnp.zeros(num_envs),
         "terminated": jnp.zeros(num_envs, bool),
         "truncated": jnp.zeros(num_envs, bool),
         "intervened": jnp.zeros(num_envs, bool),
     }
-    example["next_obs"] = example["obs"]
+    example["next_observations"] = example["observations"]
     buffer = replay.init(example, capacity)
     image_bytes = num_envs * size * size * 3
     leaves = [x for x in jax.tree.leaves(buffer) if x.dtype == jnp.uint8]
@@ -193,14 +201,14 @@ def test_uint8_images_stored_once():
     # Two cameras, each stored once per row plus the small final-frame ring.
     assert total == 2 * image_bytes * (rows + buffer.final_capacity)
     assert buffer.final_capacity == 8 < rows
-    assert buffer.data["obs"]["wrist"].dtype == jnp.uint8
+    assert buffer.data["observations"]["wrist"].dtype == jnp.uint8
 
     # The next observation inside an episode is read from the following slot.
     insert = jax.jit(replay.insert)
     for t in range(5):
         step = dict(example)
         pixel = jnp.full((num_envs, size, size, 3), t, jnp.uint8)
-        step["obs"] = {**example["obs"], "wrist": pixel, "side": pixel + 100}
+        step["observations"] = {**example["observations"], "wrist": pixel, "side": pixel + 100}
         buffer = insert(buffer, step)
     gather = jax.jit(replay.gather_chunks, static_argnums=(3, 4))
     batch = gather(buffer, jnp.array([4, 3]), jnp.array([0, 1]), 2, 0.99)
@@ -258,8 +266,8 @@ def test_insert_and_sample_trace_once():
 def test_insert_requires_next_obs():
     history = make_history(2, 3, seed=6)
     buffer = replay.init(step_of(history, 0), 2 * 4)
-    step = {k: v for k, v in step_of(history, 0).items() if k != "next_obs"}
-    with pytest.raises(KeyError, match="next_obs"):
+    step = {k: v for k, v in step_of(history, 0).items() if k != "next_observations"}
+    with pytest.raises(KeyError, match="next_observations"):
         replay.insert(buffer, step)
 
 
@@ -268,13 +276,13 @@ def test_a_step_marked_invalid_is_never_bootstrapped_from():
     ending there reports next_valid = 0, so no TD target uses the diverged state."""
     b, horizon = 2, 3
     step = {
-        "obs": {"state": jnp.zeros((b, 3))},
-        "action": jnp.zeros((b, 2)),
-        "reward": jnp.zeros(b),
+        "observations": {"state": jnp.zeros((b, 3))},
+        "actions": jnp.zeros((b, 2)),
+        "rewards": jnp.zeros(b),
         "terminated": jnp.zeros(b, bool),
         "truncated": jnp.zeros(b, bool),
         "intervened": jnp.zeros(b, bool),
-        "next_obs": {"state": jnp.ones((b, 3))},
+        "next_observations": {"state": jnp.ones((b, 3))},
     }
     buffer = replay.init(step, 40)
     for t in range(6):
@@ -297,7 +305,7 @@ def test_offline_half_draws_takeovers_in_proportion():
     online_hist = make_history(4, 30, seed=2)
     online_hist["intervened"][:] = False
     online_hist["intervened"][5:15, 2] = True  # 10 takeover steps of world 2
-    online_hist["obs"]["state"][..., 2] += 1000.0  # mark online observations
+    online_hist["observations"]["state"][..., 2] += 1000.0  # mark online observations
     offline, online = fill(demo, 120), fill(online_hist, 120)
     sample = jax.jit(replay.sample_mixed, static_argnums=(3, 4, 5, 6))
     batch = sample(offline, online, jax.random.key(0), 4096, 3, 0.9, True)
@@ -341,7 +349,7 @@ def test_from_episodes_keeps_the_first_episodes_round_robin(num_envs, num_episod
     )
     assert int(buffer.size) == len(want) == int(np.sum(keep)) and buffer.num_envs == 1
     ts, es = (np.array(v) for v in zip(*want, strict=True))
-    state = np.asarray(buffer.data["obs"]["state"][: len(want), 0])
+    state = np.asarray(buffer.data["observations"]["state"][: len(want), 0])
     np.testing.assert_array_equal(state[:, 0], ts)  # time
     np.testing.assert_array_equal(state[:, 1], es)  # env
     kept_ends = np.asarray(buffer.data["terminated"][:, 0] | buffer.data["truncated"][:, 0])

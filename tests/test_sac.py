@@ -60,7 +60,7 @@ def test_tanh_gaussian_log_prob_is_the_change_of_variables():
 def test_one_step_target_matches_python_loop(buffer_and_history):
     buffer, history = buffer_and_history
     config = tiny_config(discount=0.9, backup_entropy=True, num_critics=3)
-    steps, rows, num_envs = history["reward"].shape[0], buffer.rows, buffer.num_envs
+    steps, rows, num_envs = history["rewards"].shape[0], buffer.rows, buffer.num_envs
     ages, envs = (a.ravel() for a in np.meshgrid(np.arange(rows), np.arange(num_envs)))
     gather = jax.jit(replay.gather_chunks, static_argnums=(3, 4))
     batch = gather(buffer, jnp.asarray(ages), jnp.asarray(envs), 1, 0.9)
@@ -77,7 +77,7 @@ def test_one_step_target_matches_python_loop(buffer_and_history):
             continue
         expected = ref["rewards"][0]
         if not history["terminated"][steps - 1 - age, env]:
-            next_obs = {"state": jnp.asarray(ref["next_obs"])[None]}
+            next_obs = {"state": jnp.asarray(ref["next_observations"])[None]}
             qs = critic_apply({"params": target_params}, next_obs, next_actions[n][None])
             expected += 0.9 * (float(jnp.min(qs)) - 0.3 * float(next_logp[n]))
         np.testing.assert_allclose(float(target[n]), expected, rtol=1e-5, atol=1e-5)

@@ -162,16 +162,18 @@ def test_takeover_before_entry_hands_back_squared_up(installer):
     seg = back - start
     assert seg >= installer.cfg.min_takeover_steps and interv[start:back].all()
     # stored actions: the installer's while it drives (not the agent's push), the agent's after
-    actions = out["transition"]["action"][:, 0]
+    actions = out["transition"]["actions"][:, 0]
     assert not np.allclose(actions[start:back], PUSH)
     np.testing.assert_allclose(actions[back], PUSH)
     # handed back before the opening, squared up
-    np.testing.assert_array_less(out["transition"]["obs"]["privileged"][back, 0, 18], -6.0 + 0.5)
+    np.testing.assert_array_less(
+        out["transition"]["observations"]["privileged"][back, 0, 18], -6.0 + 0.5
+    )
     # the agent is told to re-plan when control comes back, not before
     replan = out["agent_must_replan"][:, 0]
     assert replan[back - 1] and not replan[: back - 1].any()
     # the squared-up panel then slides in under the agent's push and seats
-    assert out["transition"]["reward"][end, 0] == 1.0 and replan[end]
+    assert out["transition"]["rewards"][end, 0] == 1.0 and replan[end]
     assert not interv[back : end + 1].any()
     np.testing.assert_allclose(m["installer/episode/takeover_s"][end, 0], seg * 0.1, atol=1e-6)
     np.testing.assert_allclose(
@@ -189,12 +191,12 @@ def test_takeover_inside_hands_back_once_the_recovery_is_done(installer):
     interv = out["transition"]["intervened"][:, 0]
     start = int(np.argmax(interv))
     assert start >= 1
-    depth_at_start = out["transition"]["obs"]["privileged"][start, 0, 18] / 100.0 + 0.06
+    depth_at_start = out["transition"]["observations"]["privileged"][start, 0, 18] / 100.0 + 0.06
     assert depth_at_start > 0.0
     assert out["metrics"]["installer/trigger/clearance_loss"][start, 0] == 1.0
     done = out["done"][:, 0]
     end = int(np.argmax(done))
-    assert done.any() and out["transition"]["reward"][end, 0] == 1.0
+    assert done.any() and out["transition"]["rewards"][end, 0] == 1.0
     back = start + int(np.argmin(interv[start:]))  # first agent step after the segment
     assert start < back <= end, "the installer carried the insertion to the seat"
     assert back - start >= installer.cfg.min_takeover_steps
@@ -202,7 +204,7 @@ def test_takeover_inside_hands_back_once_the_recovery_is_done(installer):
     # handed back square: the cue has cleared
     fired = [out["metrics"][f"installer/fired/{k}"][back, 0] for k in P.PREDICATES]
     assert not any(fired)
-    np.testing.assert_allclose(out["transition"]["action"][back, 0], PUSH)
+    np.testing.assert_allclose(out["transition"]["actions"][back, 0], PUSH)
     assert out["agent_must_replan"][back - 1, 0] and out["agent_must_replan"][end, 0]
 
 
@@ -239,7 +241,7 @@ def test_a_square_push_is_never_interrupted(installer):
     assert not out["transition"]["intervened"].any()
     for name in P.PREDICATES:
         assert not out["metrics"][f"installer/fired/{name}"].any(), name
-    assert out["transition"]["reward"].sum() == 1.0
+    assert out["transition"]["rewards"].sum() == 1.0
 
 
 def test_interrupted_chunks_are_dropped(installer):
@@ -314,9 +316,9 @@ def test_real_env_sharing_jits_once_and_stays_finite(batch_env, installer):
     chex.assert_tree_all_finite((ss.env.obs, out["transition"], out["metrics"]))
     assert out["transition"]["intervened"].dtype == jnp.bool_
     interv = np.asarray(out["transition"]["intervened"])
-    act, agent = np.asarray(out["transition"]["action"]), np.asarray(out["agent"])
+    act, agent = np.asarray(out["transition"]["actions"]), np.asarray(out["agent"])
     np.testing.assert_allclose(act[~interv], agent[~interv])
     assert set(out["metrics"]) >= {f"installer/fired/{p}" for p in P.PREDICATES}
     assert set(out["metrics"]) >= {f"installer/hazard/{h}" for h in P.HAZARDS}
-    chex.assert_shape(out["transition"]["obs"]["state"], (steps, 2, STATE_DIM))
+    chex.assert_shape(out["transition"]["observations"]["state"], (steps, 2, STATE_DIM))
     assert ss2.env.obs["state"].shape == (2, STATE_DIM)

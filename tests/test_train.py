@@ -395,9 +395,9 @@ def test_a_recorded_demo_set_is_stage_ones_data(tmp_path, capsys):
         "train/demo_episodes": 2,
         "train/demo_transitions": 7,
     }
-    assert set(offline.data["obs"]) == set(spec)  # the env's keys: as the online buffer's
+    assert set(offline.data["observations"]) == set(spec)  # the env's keys: as the online buffer's
     np.testing.assert_array_equal(
-        offline.data["action"][:7, 0], np.concatenate([e.action for e in episodes[:2]])
+        offline.data["actions"][:7, 0], np.concatenate([e.action for e in episodes[:2]])
     )
     too_many = config_lib.load_config(
         None, [*TINY, f"train.demos_path={path}", "train.num_demos=4"]

@@ -51,11 +51,8 @@ def test_pixel_config_loads_and_its_buffer_fits_an_h100():
         "wrist": jnp.zeros((b, *IMAGE_SHAPE), jnp.uint8),
         "side": jnp.zeros((b, *IMAGE_SHAPE), jnp.uint8),
     }
-    example = {
-        "obs": obs, "next_obs": obs, "action": jnp.zeros((b, 7)), "reward": jnp.zeros(b),
-        "terminated": jnp.zeros(b, bool), "truncated": jnp.zeros(b, bool),
-        "intervened": jnp.zeros(b, bool),
-    }  # fmt: skip
+    no = jnp.zeros(b, bool)
+    example = replay.transition(obs, jnp.zeros((b, 7)), jnp.zeros(b), no, no, no, obs)
     # shapes only: nothing is allocated
     buffer = jax.eval_shape(lambda: replay.init(example, cfg.train.buffer_capacity))
     size = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(buffer))

@@ -9,6 +9,7 @@ from iil_jax.data.replay import (
     sample_chunks,
     sample_flagged,
     sample_mixed,
+    transition,
 )
 
 __all__ = [
@@ -20,4 +21,5 @@ __all__ = [
     "sample_chunks",
     "sample_flagged",
     "sample_mixed",
+    "transition",
 ]

@@ -47,6 +47,8 @@ from typing import Any
 
 import numpy as np
 
+from iil_jax.data import replay
+
 FORMAT = "iil_jax.demos"
 VERSION = 1
 METADATA_FILE = "metadata.json"
@@ -133,18 +135,18 @@ class DemoSet:
 
     def to_transitions(self) -> dict[str, Any]:
         """All steps as one lockstep stream for `replay.insert_sequence`: every leaf
-        (N, 1, ...) (time, env). Episodes follow each other; `next_obs` holds each step's
-        successor observation (the buffer reads it where an episode ends)."""
+        (N, 1, ...) (time, env). Episodes follow each other; `next_observations` holds each
+        step's successor observation (the buffer reads it where an episode ends)."""
         add = lambda a: a[:, None]
-        return {
-            "obs": {k: add(v) for k, v in self.obs.items()},
-            "action": add(self.action),
-            "reward": add(self.reward),
-            "terminated": add(self.terminated),
-            "truncated": add(self.truncated),
-            "intervened": add(self.intervened),
-            "next_obs": {k: add(v) for k, v in self.next_obs().items()},
-        }
+        return replay.transition(
+            observations={k: add(v) for k, v in self.obs.items()},
+            actions=add(self.action),
+            rewards=add(self.reward),
+            terminated=add(self.terminated),
+            truncated=add(self.truncated),
+            intervened=add(self.intervened),
+            next_observations={k: add(v) for k, v in self.next_obs().items()},
+        )
 
 
 # ----------------------------------------------------------------------------- writing
@@ -404,9 +406,10 @@ def episodes_from_rollout(
     extras: Sequence[str] = (),
     max_episodes: int | None = None,
 ) -> list[Episode]:
-    """Cuts time-major lockstep records (every leaf (T, B, ...): obs, action, reward,
-    terminated, truncated, done, success, next_obs; e.g. from `expert_rollout`) into the
-    episodes that started and ended inside them, in order of their end (step, then world).
+    """Cuts time-major lockstep records (every leaf (T, B, ...): observations, actions,
+    rewards, terminated, truncated, done, success, next_observations; e.g. from
+    `expert_rollout`) into the episodes that started and ended inside them, in order of their
+    end (step, then world).
 
     keep: "success" (episodes that ended in success) or "all". `extras` names per-step record
     fields to carry along. Without an "intervened" record (an expert rollout, not a shared one)
@@ -417,8 +420,8 @@ def episodes_from_rollout(
     done = np.asarray(rec["done"], bool)
     n_env = done.shape[1]
     np_tree = lambda tree: {k: np.asarray(v) for k, v in tree.items()}
-    obs, next_obs = np_tree(rec["obs"]), np_tree(rec["next_obs"])
-    cols = {k: np.asarray(rec[k]) for k in ("action", "reward", "terminated", "truncated")}
+    obs, next_obs = np_tree(rec["observations"]), np_tree(rec["next_observations"])
+    cols = {k: np.asarray(rec[k]) for k in ("actions", "rewards", "terminated", "truncated")}
     success = np.asarray(rec["success"], bool)
     extra = {k: np.asarray(rec[k]) for k in extras}
     intervened = np.asarray(rec["intervened"], bool) if "intervened" in rec else None
@@ -436,8 +439,8 @@ def episodes_from_rollout(
                         Episode(
                             obs={k: v[s, b] for k, v in obs.items()},
                             final_obs={k: v[t, b] for k, v in next_obs.items()},
-                            action=cols["action"][s, b].astype(np.float32),
-                            reward=cols["reward"][s, b].astype(np.float32),
+                            action=cols["actions"][s, b].astype(np.float32),
+                            reward=cols["rewards"][s, b].astype(np.float32),
                             terminated=cols["terminated"][s, b].astype(bool),
                             truncated=cols["truncated"][s, b].astype(bool),
                             intervened=(

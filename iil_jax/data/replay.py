@@ -10,15 +10,16 @@ stored time-major per environment: ``[rows, B, ...]`` with ``rows = capacity // 
 
 Transitions
 -----------
-A transition is a dict with (leading axis ``B``):
+A transition is a dict (:func:`transition` builds one) with leading axis ``B``, keyed as the
+sampled batches are:
 
-* ``obs``: dict pytree, the observation the action was chosen from (e.g. ``{'state': f32[B, D]}``
-  or ``{'proprio': f32[B, 18], 'wrist': u8[B, 128, 128, 3], 'side': u8[B, 128, 128, 3]}``).
-* ``action f32[B, A]``, ``reward f32[B]``, ``terminated bool[B]`` (success / true end: no
+* ``observations``: dict pytree, the observation the action was chosen from (e.g.
+  ``{'state': f32[B, D]}`` or ``{'proprio': f32[B, 18], 'wrist': u8[B, 128, 128, 3], ...}``).
+* ``actions f32[B, A]``, ``rewards f32[B]``, ``terminated bool[B]`` (success / true end: no
   bootstrap), ``truncated bool[B]`` (time-out: bootstrap), ``intervened bool[B]``.
-* ``next_obs``: same pytree as ``obs``, the observation *after* the step and before any
-  auto-reset. Required, but only stored where the episode ended (``terminated | truncated``);
-  see below.
+* ``next_observations``: same pytree as ``observations``, the observation *after* the step and
+  before any auto-reset. Required, but only stored where the episode ended
+  (``terminated | truncated``); see below.
 
 Next observations are not stored twice
 --------------------------------------
@@ -30,13 +31,14 @@ episode ends; each row records which final frame it owns, and the final frame re
 of its owner row. If the ring wrapped and overwrote a frame before its row was evicted, the
 sampler reports ``next_valid = 0`` for chunks that would need it, and learners drop them, instead of
 bootstrapping from a wrong image. With ``final_capacity >= rows / mean_episode_length`` this
-never happens. Images therefore live once in ``obs`` plus once per *episode* in the ring.
+never happens. Images therefore live once in ``observations`` plus once per *episode* in the ring.
 
 Offline and online buffers
 --------------------------
 Stage III trains on 50 % demo (offline) and 50 % online samples (:func:`sample_mixed`).
-Installer-intervened transitions count as both: they are stored once, in the online buffer
-with ``intervened=True``, and :func:`sample_mixed` also draws them into the offline half.
+Installer-intervened transitions are stored once, in the online buffer with
+``intervened=True``; the HIL-SERL-style option of :func:`sample_mixed` also draws them into the
+offline half.
 """
 
 from __future__ import annotations
@@ -52,7 +54,29 @@ from iil_jax.pytree import where_worlds
 Transition = dict[str, Any]
 Batch = dict[str, Any]
 
-STORED_FIELDS = ("obs", "action", "reward", "terminated", "truncated", "intervened")
+STORED_FIELDS = ("observations", "actions", "rewards", "terminated", "truncated", "intervened")
+
+
+def transition(
+    observations: Any,
+    actions: jax.Array,
+    rewards: jax.Array,
+    terminated: jax.Array,
+    truncated: jax.Array,
+    intervened: jax.Array,
+    next_observations: Any,
+) -> Transition:
+    """One lockstep step of ``B`` transitions (leaves ``[B, ...]``; see the module doc), the one
+    constructor every producer (collection, demonstrations, recorded sets) goes through."""
+    return {
+        "observations": observations,
+        "actions": actions,
+        "rewards": rewards,
+        "terminated": terminated,
+        "truncated": truncated,
+        "intervened": intervened,
+        "next_observations": next_observations,
+    }
 
 
 @struct.dataclass
@@ -96,17 +120,17 @@ def init(
 
     Args:
       example_transition: a batch of ``B`` transitions (leading axis ``B``), used for shapes and
-        dtypes only (uint8 images stay uint8). ``next_obs`` defaults to ``obs`` if absent.
+        dtypes only (uint8 images stay uint8).
       capacity: total transitions across all environments; ``rows = capacity // B``.
       final_capacity: final frames kept per env. Default: ``rows`` for image-free observations
         (cheap, never stale) and ``max(8, rows // 32)`` with images (episodes here last
         ~100-600 steps, so this covers any mean episode length above 32 steps).
     """
-    num_envs = int(jnp.shape(example_transition["reward"])[0])
+    num_envs = int(jnp.shape(example_transition["rewards"])[0])
     rows = capacity // num_envs
     if rows < 2:
         raise ValueError(f"capacity={capacity} gives {rows} rows for {num_envs} envs; need >= 2")
-    obs = example_transition["obs"]
+    obs = example_transition["observations"]
     if final_capacity is None:
         final_capacity = max(8, rows // 32) if _has_uint8(obs) else rows
     if final_capacity < 1:
@@ -141,22 +165,23 @@ def insert(
 ) -> ReplayBuffer:
     """Write one lockstep step of ``B`` transitions (leaves ``[B, ...]``) at the write head.
 
-    ``next_valid bool[B]`` (default all true) marks steps whose ``next_obs`` must never be
-    bootstrapped from, e.g. a simulation that diverged: such an episode end writes no final
-    frame, so every chunk ending there samples ``next_valid = 0`` and the critic drops it."""
+    ``next_valid bool[B]`` (default all true) marks steps whose ``next_observations`` must
+    never be bootstrapped from, e.g. a simulation that diverged: such an episode end writes no
+    final frame, so every chunk ending there samples ``next_valid = 0`` and the critic drops
+    it."""
     row, stamp = buffer.ptr, buffer.count
     done = jnp.logical_or(transitions["terminated"], transitions["truncated"])  # [B]
     writes = done if next_valid is None else done & next_valid
     envs = jnp.arange(buffer.num_envs)
     slot = buffer.final_ptr  # [B]
 
-    if "next_obs" not in transitions:
+    if "next_observations" not in transitions:
         raise KeyError(
-            "transitions need 'next_obs' (the observation after the step, before any auto-reset);"
-            " it is stored only where the episode ended"
+            "transitions need 'next_observations' (the observation after the step, before any "
+            "auto-reset); it is stored only where the episode ended"
         )
     # Final frames: write only where an episode ended; elsewhere rewrite the old value.
-    next_obs = transitions["next_obs"]
+    next_obs = transitions["next_observations"]
 
     def write_final(store: jax.Array, x: jax.Array) -> jax.Array:
         old = store[slot, envs]
@@ -209,9 +234,9 @@ def from_episodes(
     transitions: Transition, num_episodes: int, next_valid: jax.Array | None = None
 ) -> tuple[ReplayBuffer, jax.Array]:
     """A static buffer holding the first ``num_episodes`` episodes of lockstep records (leaves
-    ``[T, B, ...]``, with ``next_obs``), dealt round-robin over envs: each env's first episode,
-    then each env's second, ... (so ``B`` demo worlds give ``num_episodes`` demonstrations, not
-    one per world per reset).
+    ``[T, B, ...]``, with ``next_observations``), dealt round-robin over envs: each env's first
+    episode, then each env's second, ... (so ``B`` demo worlds give ``num_episodes``
+    demonstrations, not one per world per reset).
 
     The buffer has one env column holding the episodes one after another (env 0's in time
     order, then env 1's, ...), and its size is the number of steps kept: the rest of the
@@ -283,7 +308,7 @@ def gather_chunks(
     valid = stored & ~done_before
     terminated = terminated & valid
     masks = 1.0 - jnp.cumsum(terminated, axis=1).clip(max=1)
-    rewards = step_field("reward") * valid
+    rewards = step_field("rewards") * valid
     returns = jnp.sum(rewards * gamma ** steps.astype(rewards.dtype), axis=1)
 
     # The episode end inside the chunk, if any (at most one valid done per chunk).
@@ -302,14 +327,14 @@ def gather_chunks(
         cond = ended.reshape(ended.shape + (1,) * (from_row.ndim - 1))
         return jnp.where(cond, from_final, from_row)
 
-    next_observations = jax.tree.map(pick_next, buffer.data["obs"], buffer.final_obs)
+    next_observations = jax.tree.map(pick_next, buffer.data["observations"], buffer.final_obs)
     next_valid = jnp.where(ended, final_ok | chunk_terminated, next_stored)
 
     valid_f = valid.astype(jnp.float32)
     next_valid_f = next_valid.astype(jnp.float32)
-    actions = buffer.data["action"][chunk_rows, env_col]  # [N, h, A]
+    actions = buffer.data["actions"][chunk_rows, env_col]  # [N, h, A]
     return {
-        "observations": jax.tree.map(lambda x: x[start, envs], buffer.data["obs"]),
+        "observations": jax.tree.map(lambda x: x[start, envs], buffer.data["observations"]),
         "actions": actions.reshape(actions.shape[0], -1),
         "rewards": rewards,
         "valid": valid_f,

@@ -207,7 +207,7 @@ def shared_rollout(
             "intervened": out["transition"]["intervened"],
             "takeover_start": m["installer/takeover_start"] > 0,
             "done": out["done"],
-            "success": out["transition"]["terminated"] & (out["transition"]["reward"] > 0),
+            "success": out["transition"]["terminated"] & (out["transition"]["rewards"] > 0),
             "episode_takeovers": m["installer/episode/takeovers"],
             "hazard": sum(m[f"installer/hazard/{k}"] for k in P.HAZARDS) > 0,
             **{f"trigger/{k}": m[f"installer/trigger/{k}"] > 0 for k in P.PREDICATES},

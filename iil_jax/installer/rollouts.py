@@ -88,15 +88,15 @@ def expert_step(
     fresh = _init_memories(installer, nxt, key_init)
     ended = nxt.done > 0
     record = {
-        "obs": carry.state.obs,
-        "action": action,
-        "reward": nxt.reward,
+        "observations": carry.state.obs,
+        "actions": action,
+        "rewards": nxt.reward,
         "terminated": nxt.info["terminated"] > 0,
         "truncated": nxt.info["truncated"] > 0,
         "done": ended,
         "success": nxt.info["success"] > 0,
         "diverged": nxt.info["diverged"] > 0,
-        "next_obs": nxt.info["terminal_obs"],
+        "next_observations": nxt.info["terminal_obs"],
         "phase": memory.phase,
         "recovery_start": (memory.phase == RETRACT) & (memory.phase_steps == 0),
         # a recovery whose retraction ends the expert's tries squares up instead of pivoting

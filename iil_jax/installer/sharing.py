@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from iil_jax.data import replay
 from iil_jax.envs.window_insertion import State
 from iil_jax.envs.wrappers import BatchEnv
 from iil_jax.installer import expert as E
@@ -199,8 +200,8 @@ class ControlSharing:
 
     def step(self, ss: SharingState, agent_action: jax.Array) -> tuple[SharingState, dict]:
         """One lockstep step. agent_action (B, 7). Returns the next state and
-        {"transition": replay transition (obs, action, reward, terminated, truncated,
-        intervened, next_obs), "agent_must_replan": (B,), "metrics": {installer/...: (B,)}}."""
+        {"transition": `replay.transition` of the executed step, "agent_must_replan": (B,),
+        "done": (B,), "metrics": {installer/...: (B,)}}."""
         cfg, geom = self.cfg, self.geom
         keys, key_act, key_init, key_decide = split_keys(ss.keys, 4)
         cues = perception.observe(ss.env)
@@ -259,26 +260,17 @@ class ControlSharing:
         )
         must_replan = ~next_drives & (drives | ended)
 
-        transition = {
-            "obs": ss.env.obs,
-            "action": action,
-            "reward": nxt.reward,
-            "terminated": nxt.info["terminated"] > 0,
-            "truncated": nxt.info["truncated"] > 0,
-            "intervened": drives,
-            "next_obs": nxt.info["terminal_obs"],
-        }
-        f32 = lambda b: b.astype(jnp.float32)
-        triggers = {
-            f"installer/trigger/{name}": f32(started_prev & (ss.trigger == i))
-            for i, name in enumerate(P.PREDICATES)
-        }
+        transition = replay.transition(
+            observations=ss.env.obs,
+            actions=action,
+            rewards=nxt.reward,
+            terminated=nxt.info["terminated"] > 0,
+            truncated=nxt.info["truncated"] > 0,
+            intervened=drives,
+            next_observations=nxt.info["terminal_obs"],
+        )
         metrics = {
-            "installer/intervened": f32(drives),
-            "installer/takeover_start": f32(started_prev),
-            **{f"installer/fired/{k}": f32(v) for k, v in fired_now.items()},
-            **triggers,
-            **{f"installer/hazard/{k}": f32(v) for k, v in hazard.items()},
+            **_step_metrics(drives, started_prev, ss.trigger, fired_now, hazard),
             **episode_metrics,
         }
         new_ss = SharingState(
@@ -300,6 +292,22 @@ class ControlSharing:
             "done": ended,
             "metrics": metrics,
         }
+
+
+def _step_metrics(drives, started, trigger, fired: dict, hazard: dict) -> dict[str, jax.Array]:
+    """{installer/...: (B,) float} of one step: who drove, where a takeover started and on which
+    predicate (`trigger`, its index in PREDICATES), what fired, and which hazards occurred."""
+    f32 = lambda b: b.astype(jnp.float32)
+    return {
+        "installer/intervened": f32(drives),
+        "installer/takeover_start": f32(started),
+        **{f"installer/fired/{k}": f32(v) for k, v in fired.items()},
+        **{
+            f"installer/trigger/{name}": f32(started & (trigger == i))
+            for i, name in enumerate(P.PREDICATES)
+        },
+        **{f"installer/hazard/{k}": f32(v) for k, v in hazard.items()},
+    }
 
 
 # ----------------------------------------------------------------------------- action chunks

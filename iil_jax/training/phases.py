@@ -146,15 +146,8 @@ def init(
 def empty_online(p: Protocol, obs: Any) -> replay.ReplayBuffer:
     """An empty online buffer for the training worlds' observations `obs` (leaves ``[B, ...]``)."""
     b = p.num_envs
-    example = {
-        "obs": obs,
-        "action": jnp.zeros((b, ACTION_DIM)),
-        "reward": jnp.zeros(b),
-        "terminated": jnp.zeros(b, bool),
-        "truncated": jnp.zeros(b, bool),
-        "intervened": jnp.zeros(b, bool),
-        "next_obs": obs,
-    }
+    no = jnp.zeros(b, bool)
+    example = replay.transition(obs, jnp.zeros((b, ACTION_DIM)), jnp.zeros(b), no, no, no, obs)
     return replay.init(example, p.cfg.train.buffer_capacity)
 
 
@@ -162,9 +155,11 @@ def _demonstrations(p: Protocol, key: jax.Array) -> tuple[replay.ReplayBuffer, d
     """Stage I data: the demonstrator alone for `demo_steps` lockstep steps -> offline buffer."""
     carry = init_carry(p.demonstrator, p.demo_env, key)
     _, rec = expert_rollout(p.demonstrator, p.demo_env, carry, p.demo_steps)
-    keys = ("obs", "action", "reward", "terminated", "truncated", "next_obs")
-    trans = {k: rec[k] for k in keys}
-    trans["intervened"] = jnp.zeros_like(rec["terminated"])  # demos are not takeovers
+    keys = ("observations", "actions", "rewards", "terminated", "truncated", "next_observations")
+    trans = replay.transition(
+        **{k: rec[k] for k in keys},
+        intervened=jnp.zeros_like(rec["terminated"]),  # demos are not takeovers
+    )
     # a diverged demo world's last step is never bootstrapped from, as online
     offline, keep = replay.from_episodes(trans, p.cfg.train.num_demos, ~rec["diverged"])
     ended = keep & ((rec["terminated"] > 0) | (rec["truncated"] > 0))
@@ -195,12 +190,12 @@ def load_demonstrations(p: Protocol) -> tuple[replay.ReplayBuffer, dict[str, jax
     steps = int(demos.episode_start[tc.num_demos - 1] + demos.episode_length[tc.num_demos - 1])
     trans = demos.to_transitions()
     # the env's observation keys only: the offline and online halves of a batch must agree
-    for name in ("obs", "next_obs"):
+    for name in ("observations", "next_observations"):
         trans[name] = {k: v for k, v in trans[name].items() if k in spec}
     trans = jax.tree.map(lambda x: jnp.asarray(x[:steps]), trans)
     offline, keep = replay.from_episodes(trans, tc.num_demos)
     stats = {
-        "train/demo_episodes_seated": jnp.sum(keep & trans["terminated"] & (trans["reward"] > 0)),
+        "train/demo_episodes_seated": jnp.sum(keep & trans["terminated"] & (trans["rewards"] > 0)),
         "train/demo_episodes": jnp.sum(keep & (trans["terminated"] | trans["truncated"])),
         "train/demo_transitions": offline.size,
     }
@@ -240,8 +235,8 @@ def collect_epoch(
         buf = replay.insert(buf, trans, next_valid=ss.env.info["diverged"] == 0)
         rec = {
             "done": out["done"],
-            "success": trans["terminated"] & (trans["reward"] > 0),
-            "reward": trans["reward"],
+            "success": trans["terminated"] & (trans["rewards"] > 0),
+            "reward": trans["rewards"],
             "intervened": trans["intervened"],
             "diverged": ss.env.info["diverged"],
             **out["metrics"],
