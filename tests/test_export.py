@@ -358,7 +358,7 @@ def test_cli_reports_a_checkpoint_error_with_exit_code_2(monkeypatch, capsys, qc
     saved = []
     fake = types.ModuleType("iil_jax.checkpoint")
     fake.CheckpointError, fake.restore_agent = CheckpointError, restore_agent
-    fake.read_meta = lambda path: {"epoch": 4, "env_steps": 80, "seeds": [0]}
+    fake.read_meta = lambda path, agent_only=False: {"epoch": 4, "env_steps": 80, "seeds": [0]}
     fake.save_policy = lambda directory, cfg, agent, info: saved.append((directory, info))
     fake.EXPORT_JAX_DIR = "jax"
     monkeypatch.setitem(sys.modules, "iil_jax.checkpoint", fake)
