@@ -46,6 +46,8 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+from iil_jax import sharding as sharding_lib
+
 FORMAT_VERSION = 3  # 1 kept the agent and the rest of the state as two items
 # formats whose agent this version still reads (evaluate, export): 2 differs from 3 only in the
 # replay buffers' field names (obs/action/reward, now observations/actions/rewards)
@@ -248,9 +250,14 @@ def _all_finite(tree: Any) -> bool:
     )
 
 
-def _restore_state(path: str | Path, abstract: Any, step: int | None, part: bool) -> tuple:
+def _restore_state(
+    path: str | Path, abstract: Any, step: int | None, part: bool, shardings: Any = None
+) -> tuple:
     """(raw tree, meta) of the state item of checkpoint `step` (the latest by default),
-    restored against the raw abstract tree `abstract`; with `part`, only its top-level names."""
+    restored against the raw abstract tree `abstract`; with `part`, only its top-level names.
+    `shardings` (a tree of `NamedSharding`s like `abstract`) places each leaf on a mesh, each
+    device reading only its own shards; without it, everything goes to this process's first
+    device."""
     import orbax.checkpoint as ocp
 
     root, step = locate(path, step)
@@ -266,7 +273,7 @@ def _restore_state(path: str | Path, abstract: Any, step: int | None, part: bool
     if saved is None:
         raise CheckpointError(f"{where}: item 'state' is missing (a partial checkpoint?)")
     _check_shapes(saved, abstract, "state", where, part=part)
-    abstract = on_this_device(abstract)
+    abstract = on_this_device(abstract) if shardings is None else _placed(abstract, shardings)
     args = ocp.args.PyTreeRestore(
         abstract,
         restore_args=ocp.checkpoint_utils.construct_restore_args(abstract),
@@ -281,13 +288,30 @@ def _restore_state(path: str | Path, abstract: Any, step: int | None, part: bool
     return raw, meta
 
 
+def _placed(raw: Any, shardings: Any) -> Any:
+    """The raw abstract tree with each leaf's sharding; the 1-element stand-ins of empty arrays
+    (`to_raw`) are copied to every device of the mesh."""
+
+    def leaf(a, s):
+        if a.shape == (1,) and s.spec != sharding_lib.REPLICATED:
+            s = jax.sharding.NamedSharding(s.mesh, sharding_lib.REPLICATED)
+        return jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s)
+
+    return jax.tree.map(leaf, raw, shardings)
+
+
 def restore(
-    path: str | Path, abstract_state: Any, step: int | None = None
+    path: str | Path, abstract_state: Any, step: int | None = None, shardings: Any = None
 ) -> tuple[Any, dict[str, Any]]:
     """(state, meta) of the latest (or given) checkpoint under `path`: the whole `TrainState`
     a run resumes from. `abstract_state` is its typed tree of `jax.ShapeDtypeStruct` (from
-    `jax.eval_shape`, `training.loop.abstract_state`)."""
-    raw, meta = _restore_state(path, raw_abstract(abstract_state), step, part=False)
+    `jax.eval_shape`, `training.loop.abstract_state`); `shardings`, if given, a like tree of
+    `NamedSharding`s to restore onto (a checkpoint written on any device count restores onto
+    any other)."""
+    # the raw tree has the typed one's structure: a key's sharding serves its key data
+    raw, meta = _restore_state(
+        path, raw_abstract(abstract_state), step, part=False, shardings=shardings
+    )
     return from_raw(raw, abstract_state), meta
 
 

@@ -164,6 +164,7 @@ def validate_tree(cfg: Any, path: str = "") -> None:
 from iil_jax.agents import AGENT_CONFIGS, QCFQLConfig  # noqa: E402
 from iil_jax.envs.config import EnvConfig  # noqa: E402
 from iil_jax.installer.config import InstallerConfig  # noqa: E402
+from iil_jax.sharding import MeshConfig  # noqa: E402
 
 # Table 2 of the paper: each method is an agent kind plus protocol switches.
 METHODS: dict[str, dict[str, Any]] = {
@@ -244,6 +245,7 @@ class Config:
     installer: InstallerConfig = dataclasses.field(default_factory=InstallerConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
     agent: Any = dataclasses.field(default_factory=QCFQLConfig)
+    mesh: MeshConfig = dataclasses.field(default_factory=MeshConfig)
 
     @property
     def method(self) -> dict[str, Any]:
@@ -255,7 +257,7 @@ def build_config(values: dict[str, Any]) -> Config:
     names = [f.name for f in dataclasses.fields(Config)]
     unknown = sorted(set(values) - set(names))
     if unknown:
-        raise ConfigError(f"unknown key {unknown[0]} (valid: agent, env, installer, train)")
+        raise ConfigError(f"unknown key {unknown[0]} (valid: {', '.join(sorted(names))})")
     sections = {name: _section(values.get(name), name) for name in names}
     train = from_dict(TrainConfig, sections["train"], "train")
     validate_tree(train, "train.")
@@ -278,9 +280,11 @@ def build_config(values: dict[str, Any]) -> Config:
         installer=from_dict(InstallerConfig, sections["installer"], "installer"),
         train=train,
         agent=agent,
+        mesh=from_dict(MeshConfig, sections["mesh"], "mesh"),
     )
-    for name in ("env", "installer", "agent"):
+    for name in ("env", "installer", "agent", "mesh"):
         validate_tree(getattr(cfg, name), f"{name}.")
+    check_mesh(cfg, cfg.mesh.devices)
     if cfg.env.obs_mode == "proprio":  # the env offers it (Gym wrapper); no actor consumes it
         raise ConfigError(
             "env.obs_mode: the agents act on 'state', 'privileged' or 'pixels'; 'proprio' (the "
@@ -289,6 +293,21 @@ def build_config(values: dict[str, Any]) -> Config:
     if "horizon" in method and getattr(cfg.agent, "horizon", None) != method["horizon"]:
         raise ConfigError(f"agent.horizon must be {method['horizon']} for {train.method}")
     return cfg
+
+
+def check_mesh(cfg: Config, devices: int) -> None:
+    """The world batch and every learner batch must split evenly over `devices` (0: not known
+    before the run sees its devices; `training.loop` checks again then)."""
+    if devices <= 1:
+        return
+    for key, value in (
+        ("env.num_envs", cfg.env.num_envs),
+        ("agent.batch_size", cfg.agent.batch_size),
+    ):
+        if value % devices:
+            raise ConfigError(
+                f"{key}={value} does not split over mesh.devices={devices}: use a multiple of it"
+            )
 
 
 def load_config(path: str | Path | None, overrides: list[str] | tuple[str, ...] = ()) -> Config:

@@ -155,7 +155,7 @@ def evaluate_checkpoint(
     cfg = dataclasses.replace(
         saved_cfg, train=dataclasses.replace(saved_cfg.train, eval_episodes=episodes)
     )
-    full_depth = phases.protocol(cfg).full_depth
+    full_depth = phases.protocol(cfg, split_worlds=False).full_depth
     key = jax.random.key(cfg.train.eval_seed)
     run = make_evaluate(cfg, episodes)
     pin, mask = condition.arrays()

@@ -130,10 +130,11 @@ def main(argv: list[str] | None = None) -> int:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
     try:
         if args.resume:
-            if args.config or args.set or args.seeds:
+            # where the arrays live may change (a checkpoint restores onto any device count)
+            if args.config or args.seeds or any(not s.startswith("mesh.") for s in args.set):
                 raise config_lib.ConfigError(
                     "--resume continues a run with its saved config and seeds; drop --config, "
-                    "--set and --seeds"
+                    "--seeds and every --set but mesh.*"
                 )
             # the run directory, also when given its checkpoints/ or one step's directory
             root, step = checkpoint.locate(args.resume)
@@ -144,7 +145,8 @@ def main(argv: list[str] | None = None) -> int:
                     f"--resume {args.resume}: a run resumes from its last checkpoint "
                     f"({meta['epoch']}), not checkpoint {step}; give the run directory {run_dir}"
                 )
-            cfg = config_lib.build_config(meta["config"])
+            overrides = config_lib.parse_overrides(args.set)
+            cfg = config_lib.build_config(config_lib.merge(meta["config"], overrides))
             seeds = tuple(meta["seeds"])
         else:
             config = resources.config_path(args.config) if args.config else DEFAULT_CONFIG

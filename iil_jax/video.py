@@ -29,7 +29,7 @@ def make_video_rollout(cfg: config_lib.Config, n_total: int, k: int):
     (same starts; the policy's noise is drawn anew), recorded every step for `cfg.env.horizon`
     steps by the evaluator's episode loop: qpos ``[T+1, k, nq]``, alive ``[T+1, k]`` (the frame
     belongs to the episode), depth (m) and contact force (N) ``[T+1, k]``, success ``[k]``."""
-    p = phases.protocol(cfg)
+    p = phases.protocol(cfg, split_worlds=False)
     one = BatchEnv.sized(p.env, k)
 
     def rollout(agent, key, pin, mask):
@@ -55,7 +55,7 @@ def make_drawer(cfg: config_lib.Config, size: int, chunk: int = 32):
     from iil_jax.envs import render
     from iil_jax.envs.config import CAMERAS
 
-    env = phases.protocol(cfg).env
+    env = phases.protocol(cfg, split_worlds=False).env
     renderer = render.Renderer.build(env.mj_model, CAMERAS, size, size)
     template = mjx.make_data(env.smooth_model)
 

@@ -4,6 +4,14 @@ so any test that makes them retrace fails."""
 
 from __future__ import annotations
 
+import os
+
+# 4 CPU devices for the sharded paths (tests/test_sharding.py), set before JAX starts a backend;
+# everything else runs on the first of them, as on a one-device machine
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    flags = os.environ.get("XLA_FLAGS", "")
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count=4".strip()
+
 import chex
 import jax
 import pytest

@@ -49,6 +49,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from iil_jax import sharding
 from iil_jax.pytree import where_worlds
 
 Transition = dict[str, Any]
@@ -107,6 +108,24 @@ class ReplayBuffer:
     def final_capacity(self) -> int:
         """Final-frame ring length per environment (static)."""
         return self.final_owner.shape[0]
+
+
+def buffer_specs(buffer: ReplayBuffer) -> ReplayBuffer:
+    """The buffer's `PartitionSpec`s when its env columns are split over a mesh
+    (`iil_jax.sharding`): each device holds the rows and final frames of its own worlds."""
+    column, world = sharding.split(1), sharding.split(0)
+    per_column = lambda tree: jax.tree.map(lambda _: column, tree)
+    return buffer.replace(
+        data=per_column(buffer.data),
+        final_index=column,
+        stamp=sharding.REPLICATED,
+        final_obs=per_column(buffer.final_obs),
+        final_owner=column,
+        final_ptr=world,
+        ptr=sharding.REPLICATED,
+        size=sharding.REPLICATED,
+        count=sharding.REPLICATED,
+    )
 
 
 def _has_uint8(tree: Any) -> bool:

@@ -25,10 +25,12 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+from jax.sharding import Mesh, PartitionSpec
 
 from iil_jax.envs.config import InitialCondition
 from iil_jax.envs.window_insertion import State, WindowInsertionEnv
 from iil_jax.pytree import where_worlds
+from iil_jax.sharding import AXIS
 
 
 def resolve_batch_mode(batch_mode: str) -> str:
@@ -156,3 +158,41 @@ class BatchEnv:
 
 def _with_terminal_obs(state: State) -> State:
     return state.replace(info={**state.info, "terminal_obs": state.obs})
+
+
+class ShardedBatchEnv:
+    """`BatchEnv`'s interface over worlds split across the devices of `mesh` (axis
+    `sharding.AXIS`): each device resets and steps its own slice with `local`, a `BatchEnv` of
+    ``num_envs / devices`` worlds (one MJX batch, or one Warp batch, per device) under
+    `jax.shard_map`. A world's key, state and actions are the same as unsharded, so are its
+    steps."""
+
+    def __init__(self, local: BatchEnv, mesh: Mesh):
+        self.local, self.mesh = local, mesh
+        self.env = local.env
+        self.num_envs = local.num_envs * mesh.size
+        self.batch_mode = local.batch_mode
+
+    def _per_device(self, fn: Callable, *args):
+        spec = PartitionSpec(AXIS)
+        # every input and output is split by world, so no value is claimed to be the same on
+        # every device and the checks of such claims (check_vma) have nothing to check; the
+        # env's own scans start from constants, which those checks would reject
+        per_device = jax.shard_map(
+            fn, mesh=self.mesh, in_specs=spec, out_specs=spec, check_vma=False
+        )
+        return per_device(*args)
+
+    def reset(self, key: jax.Array, init: InitialCondition | None = None) -> State:
+        return self.reset_worlds(jax.random.split(key, self.num_envs), init)
+
+    def reset_worlds(self, keys: jax.Array, init: InitialCondition | None = None) -> State:
+        if init is None:
+            return self._per_device(self.local.reset_worlds, keys)
+        return self._per_device(self.local.reset_worlds, keys, init)
+
+    def step_worlds(self, state: State, action: jax.Array) -> State:
+        return self._per_device(self.local.step_worlds, state, action)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        return self._per_device(self.local.step, state, action)

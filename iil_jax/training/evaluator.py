@@ -320,7 +320,7 @@ def make_evaluate(cfg: config_lib.Config, n: int):
     pinned starts (`pin`, `mask` are traced). Outputs as the trainer's, plus ``start`` (the
     episodes' InitialCondition, leaves ``[n, 3]`` / ``[n, 5]``). `cfg.train.eval_episodes`
     must be `n`."""
-    p = phases.protocol(cfg)
+    p = phases.protocol(cfg, split_worlds=False)
 
     def run(agent, key, pin, mask):
         init = starts(p.env, jax.random.split(key)[0], n, pin, mask)

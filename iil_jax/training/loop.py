@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from iil_jax import checkpoint
+from iil_jax import checkpoint, sharding
 from iil_jax import config as config_lib
 from iil_jax.outputs import RunLogger
 from iil_jax.training import evaluator, phases
@@ -44,6 +44,13 @@ class Phases:
     update: Callable[[TrainState, int, str], tuple[TrainState, dict]]  # (state, n, mode)
     evaluate: Callable[..., dict]  # (agent, key, init=None) -> per-episode outputs
     empty_online: Callable[[TrainState], Any]  # a fresh online buffer for the state's worlds
+    mesh: Any = None  # the devices the worlds (one seed) or the seeds (a sweep) are split over
+    state_specs: Callable[[TrainState], TrainState] | None = None  # where the state lives
+
+    def state_shardings(self, state: TrainState) -> TrainState | None:
+        """`NamedSharding`s of a state shaped like `state` (e.g. to restore it onto the mesh);
+        None on one device."""
+        return None if self.mesh is None else sharding.named(self.mesh, self.state_specs(state))
 
 
 @functools.lru_cache(maxsize=4)
@@ -59,7 +66,26 @@ def compile_phases(cfg: config_lib.Config, num_seeds: int = 1) -> Phases:
     if num_seeds > 1 and cfg.env.render_cull:
         # under the seed vmap the renderer's batch-wide cond would run both of its sides
         cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, render_cull=False))
-    p = phases.protocol(cfg)
+    try:
+        mesh = sharding.make_mesh(cfg.mesh)
+    except ValueError as e:
+        raise config_lib.ConfigError(str(e)) from e
+    if mesh is not None:  # mesh.devices=0 is resolved only now
+        config_lib.check_mesh(cfg, mesh.size)
+        if num_seeds > 1 and num_seeds % mesh.size:
+            raise config_lib.ConfigError(
+                f"--seeds: {num_seeds} seeds do not split over mesh.devices={mesh.size}"
+            )
+    p = phases.protocol(cfg, split_worlds=num_seeds == 1)
+    if num_seeds > 1:  # a sweep splits the leading seed axis of everything
+        specs = lambda state: jax.tree.map(lambda _: sharding.split(0), state)
+    else:
+        specs = phases.state_specs
+    place = lambda tree, spec_of: tree
+    if mesh is not None:
+        place = lambda tree, spec_of: jax.lax.with_sharding_constraint(
+            tree, sharding.named(mesh, spec_of(tree))
+        )
 
     # The jitted programs return only what a phase changes, so the buffers it merely reads are
     # never copied; the wrappers below put the state back together.
@@ -91,10 +117,28 @@ def compile_phases(cfg: config_lib.Config, num_seeds: int = 1) -> Phases:
         per_seed = jax.vmap(evaluate, in_axes=(0, None, None))
         evaluate = lambda agent, key, init=None: per_seed(agent, key, init)
 
+    # on a mesh every program leaves the state where `specs` puts it, so the next program
+    # finds it there and the donated buffers are reused in place
+    def init_placed(keys, demos=None):
+        state, stats = init(keys, demos)
+        return place(state, specs), stats
+
+    def collect_placed(agent, offline, carry, *args):
+        (online, collector, epoch, key), records = collect(agent, offline, carry, *args)
+        state = place(TrainState(agent, offline, online, collector, epoch, key), specs)
+        return (state.online, state.collector, state.epoch, state.key), records
+
+    def update_placed(state, n, mode):
+        agent, info = update(state, n, mode)
+        return place(state.replace(agent=agent), specs).agent, info
+
+    def empty_online_placed(state):
+        return place(state.replace(online=empty_online(state)), specs).online
+
     # the online buffer and the collector are donated: a collection epoch updates them in place
     # instead of holding two copies (the buffer can be tens of GB with pixels)
-    collect_jit = jax.jit(collect, static_argnums=3, donate_argnums=2)
-    update_jit = jax.jit(update, static_argnums=(1, 2))
+    collect_jit = jax.jit(collect_placed, static_argnums=3, donate_argnums=2)
+    update_jit = jax.jit(update_placed, static_argnums=(1, 2))
 
     def collect_state(state: TrainState, steps: int, share_on, active):
         carry = (state.online, state.collector, state.epoch, state.key)
@@ -110,11 +154,13 @@ def compile_phases(cfg: config_lib.Config, num_seeds: int = 1) -> Phases:
     return Phases(
         protocol=p,
         num_seeds=num_seeds,
-        init=jax.jit(init),
+        init=jax.jit(init_placed),
         collect=collect_state,
         update=update_state,
         evaluate=jax.jit(evaluate),
-        empty_online=jax.jit(empty_online),
+        empty_online=jax.jit(empty_online_placed),
+        mesh=mesh,
+        state_specs=specs,
     )
 
 
@@ -169,7 +215,7 @@ def device_memory() -> dict[str, float]:
 
 def abstract_state(cfg: config_lib.Config, num_seeds: int = 1) -> TrainState:
     """Shapes and dtypes of the `TrainState` of `cfg` (``jax.eval_shape``: nothing runs)."""
-    p = phases.protocol(cfg)
+    p = phases.protocol(cfg, split_worlds=num_seeds == 1)
     init = functools.partial(phases.init, p)
     if num_seeds > 1:
         init = jax.vmap(init, in_axes=(0, None))
@@ -181,7 +227,7 @@ def recorded_demos(cfg: config_lib.Config) -> tuple[Any, dict] | None:
     set (``train.demos_path``), else None (the demonstrator records them in the run)."""
     if not cfg.train.demos_path:
         return None
-    return phases.load_demonstrations(phases.protocol(cfg))
+    return phases.load_demonstrations(phases.protocol(cfg, split_worlds=False))
 
 
 # ---------------------------------------------------------------------------------- the loop
@@ -231,7 +277,8 @@ class _Session:
         abstract = abstract_state(self.cfg, len(self.seeds))
         if not self.cfg.train.checkpoint_buffer:
             abstract = abstract.replace(online=None)
-        state, meta = checkpoint.restore(self.logger.run_dir, abstract)
+        shardings = self.ph.state_shardings(abstract)
+        state, meta = checkpoint.restore(self.logger.run_dir, abstract, shardings=shardings)
         if meta["seeds"] != list(self.seeds):
             raise checkpoint.CheckpointError(
                 f"{self.logger.run_dir}: checkpoint holds seeds {meta['seeds']}, asked for "

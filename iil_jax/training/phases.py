@@ -24,9 +24,11 @@ import jax.numpy as jnp
 from flax import struct
 
 from iil_jax import config as config_lib
+from iil_jax import sharding
 from iil_jax.agents import AGENTS
 from iil_jax.data import demo_format, replay
 from iil_jax.envs import ACTION_DIM, BatchEnv, WindowInsertionEnv
+from iil_jax.envs.wrappers import ShardedBatchEnv
 from iil_jax.installer import sharing
 from iil_jax.installer.config import HUMAN_AIM
 from iil_jax.installer.expert import Installer
@@ -63,9 +65,9 @@ class Protocol:
 
     cfg: config_lib.Config
     env: WindowInsertionEnv
-    batch_env: BatchEnv  # the training worlds, cfg.env.num_envs
+    batch_env: BatchEnv | ShardedBatchEnv  # the training worlds, cfg.env.num_envs
     demo_env: BatchEnv  # Stage I's demo worlds (at most num_demos)
-    eval_env: BatchEnv  # held-out episodes, one per world
+    eval_env: BatchEnv | ShardedBatchEnv  # held-out episodes, one per world
     installer: Installer
     demonstrator: Installer
     control: sharing.ControlSharing
@@ -74,10 +76,15 @@ class Protocol:
     discount: float
     batch_size: int
     demo_steps: int  # Stage I lockstep steps
+    mesh: Any = None  # the devices the worlds are split over (`iil_jax.sharding`), or None
 
     @property
     def num_envs(self) -> int:
         return self.batch_env.num_envs
+
+    def split_batch(self, batch: Any) -> Any:
+        """A learner batch split over the mesh along its rows: data-parallel updates."""
+        return sharding.constrain(self.mesh, batch, sharding.split(0))
 
     @property
     def full_depth(self) -> float:
@@ -86,10 +93,16 @@ class Protocol:
 
 
 @functools.lru_cache(maxsize=8)
-def protocol(cfg: config_lib.Config) -> Protocol:
-    """The `Protocol` of `cfg` (cached: the same config builds its model and envs once)."""
+def protocol(cfg: config_lib.Config, split_worlds: bool = True) -> Protocol:
+    """The `Protocol` of `cfg` (cached: the same config builds its model and envs once). With
+    `split_worlds` and a mesh of several devices (``mesh.devices``), the training worlds and the
+    held-out episodes are split over it (`sharding`); a seed sweep splits its seeds instead."""
     env = WindowInsertionEnv(cfg.env)
-    benv = BatchEnv(env)
+    mesh = sharding.make_mesh(cfg.mesh) if split_worlds else None
+    benv = BatchEnv(env) if mesh is None else _split_envs(env, cfg.env.num_envs, mesh)
+    eval_env = BatchEnv.sized(env, cfg.train.eval_episodes)
+    if mesh is not None and cfg.train.eval_episodes % mesh.size == 0:
+        eval_env = _split_envs(env, cfg.train.eval_episodes, mesh)
     installer = Installer.make(env, cfg.installer)
     # Stage I's expert aims like a person unless told otherwise; takeovers use cfg.installer
     demo_cfg = cfg.installer
@@ -105,7 +118,7 @@ def protocol(cfg: config_lib.Config) -> Protocol:
         env=env,
         batch_env=benv,
         demo_env=demo_env,
-        eval_env=BatchEnv.sized(env, cfg.train.eval_episodes),
+        eval_env=eval_env,
         installer=installer,
         demonstrator=Installer.make(env, demo_cfg),
         control=sharing.ControlSharing(installer, benv),
@@ -114,7 +127,17 @@ def protocol(cfg: config_lib.Config) -> Protocol:
         discount=agent_cfg.discount,
         batch_size=agent_cfg.batch_size,
         demo_steps=math.ceil(cfg.train.num_demos / demo_env.num_envs) * cfg.env.horizon,
+        mesh=mesh,
     )
+
+
+def _split_envs(env: WindowInsertionEnv, num_envs: int, mesh: Any) -> ShardedBatchEnv:
+    """`num_envs` worlds split over `mesh`: a `BatchEnv` of its share per device (under Warp,
+    of an env whose contact buffer is sized for that share)."""
+    local = num_envs // mesh.size
+    if env.cfg.impl != "jax":
+        env = WindowInsertionEnv(dataclasses.replace(env.cfg, num_envs=local))
+    return ShardedBatchEnv(BatchEnv(env, local), mesh)
 
 
 def init(
@@ -202,6 +225,20 @@ def load_demonstrations(p: Protocol) -> tuple[replay.ReplayBuffer, dict[str, jax
     return offline, stats
 
 
+def state_specs(state: TrainState) -> TrainState:
+    """Where each part of a single-seed state lives on a mesh, as `PartitionSpec`s: the
+    collector and the online buffer split along their world axes, the rest copied."""
+    copied = lambda tree: jax.tree.map(lambda _: sharding.REPLICATED, tree)
+    return TrainState(
+        agent=copied(state.agent),
+        offline=copied(state.offline),
+        online=None if state.online is None else replay.buffer_specs(state.online),
+        collector=jax.tree.map(lambda _: sharding.split(0), state.collector),
+        epoch=sharding.REPLICATED,
+        key=sharding.REPLICATED,
+    )
+
+
 def epoch_keys(state: TrainState) -> tuple[jax.Array, jax.Array]:
     """(collection key, update key) of the state's current epoch."""
     key_collect, key_update = jax.random.split(jax.random.fold_in(state.key, state.epoch))
@@ -278,12 +315,12 @@ def update_block(
     def body(agent, key):
         if mode == "bc":
             batch = replay.sample_chunks(state.offline, key, batch_size, h, gamma)
-            return agent.pretrain(batch)
+            return agent.pretrain(p.split_batch(batch))
         batch = replay.sample_mixed(
             state.offline, state.online, key, batch_size, h, gamma,
             p.cfg.train.interventions_offline,
         )  # fmt: skip
-        return agent.update(batch, critic_only=mode == "critic")
+        return agent.update(p.split_batch(batch), critic_only=mode == "critic")
 
     agent, infos = jax.lax.scan(body, state.agent, jax.random.split(key, n))
     return state.replace(agent=agent), jax.tree.map(jnp.mean, infos)
