@@ -66,26 +66,8 @@ def compile_phases(cfg: config_lib.Config, num_seeds: int = 1) -> Phases:
     if num_seeds > 1 and cfg.env.render_cull:
         # under the seed vmap the renderer's batch-wide cond would run both of its sides
         cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, render_cull=False))
-    try:
-        mesh = sharding.make_mesh(cfg.mesh)
-    except ValueError as e:
-        raise config_lib.ConfigError(str(e)) from e
-    if mesh is not None:  # mesh.devices=0 is resolved only now
-        config_lib.check_mesh(cfg, mesh.size)
-        if num_seeds > 1 and num_seeds % mesh.size:
-            raise config_lib.ConfigError(
-                f"--seeds: {num_seeds} seeds do not split over mesh.devices={mesh.size}"
-            )
+    mesh, specs, place = _layout(cfg, num_seeds)
     p = phases.protocol(cfg, split_worlds=num_seeds == 1)
-    if num_seeds > 1:  # a sweep splits the leading seed axis of everything
-        specs = lambda state: jax.tree.map(lambda _: sharding.split(0), state)
-    else:
-        specs = phases.state_specs
-    place = lambda tree, spec_of: tree
-    if mesh is not None:
-        place = lambda tree, spec_of: jax.lax.with_sharding_constraint(
-            tree, sharding.named(mesh, spec_of(tree))
-        )
 
     # The jitted programs return only what a phase changes, so the buffers it merely reads are
     # never copied; the wrappers below put the state back together.
@@ -162,6 +144,33 @@ def compile_phases(cfg: config_lib.Config, num_seeds: int = 1) -> Phases:
         mesh=mesh,
         state_specs=specs,
     )
+
+
+def _layout(cfg: config_lib.Config, num_seeds: int) -> tuple[Any, Callable, Callable]:
+    """(mesh or None, specs(state) -> its PartitionSpecs, place(tree, specs) -> the tree
+    constrained to them inside a jitted function) for `cfg` and `num_seeds`: one seed splits
+    its worlds (`phases.state_specs`), a sweep the leading seed axis of everything."""
+    try:
+        mesh = sharding.make_mesh(cfg.mesh)
+    except ValueError as e:
+        raise config_lib.ConfigError(str(e)) from e
+    if mesh is not None:  # mesh.devices=0 is resolved only now
+        config_lib.check_mesh(cfg, mesh.size)
+        if num_seeds > 1 and num_seeds % mesh.size:
+            raise config_lib.ConfigError(
+                f"--seeds: {num_seeds} seeds do not split over mesh.devices={mesh.size}"
+            )
+    if num_seeds > 1:
+        specs = lambda state: jax.tree.map(lambda _: sharding.split(0), state)
+    else:
+        specs = phases.state_specs
+
+    def place(tree, spec_of):
+        if mesh is None:
+            return tree
+        return jax.lax.with_sharding_constraint(tree, sharding.named(mesh, spec_of(tree)))
+
+    return mesh, specs, place
 
 
 # ---------------------------------------------------------------------------------- helpers
