@@ -69,8 +69,9 @@ def named(mesh: Mesh, specs: Any) -> Any:
     )
 
 
-def constrain(mesh: Mesh | None, tree: Any, spec: PartitionSpec) -> Any:
-    """`tree` (every leaf) laid out as `spec` inside a jitted function; as it is without a mesh."""
+def constrain(mesh: Mesh | None, tree: Any, specs: Any) -> Any:
+    """`tree` laid out as `specs` (one `PartitionSpec` for every leaf, or a tree of them like
+    `tree`) inside a jitted function; as it is without a mesh."""
     if mesh is None:
         return tree
-    return jax.lax.with_sharding_constraint(tree, NamedSharding(mesh, spec))
+    return jax.lax.with_sharding_constraint(tree, named(mesh, specs))

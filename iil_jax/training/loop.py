@@ -166,9 +166,7 @@ def _layout(cfg: config_lib.Config, num_seeds: int) -> tuple[Any, Callable, Call
         specs = phases.state_specs
 
     def place(tree, spec_of):
-        if mesh is None:
-            return tree
-        return jax.lax.with_sharding_constraint(tree, sharding.named(mesh, spec_of(tree)))
+        return sharding.constrain(mesh, tree, spec_of(tree))
 
     return mesh, specs, place
 
