@@ -13,9 +13,18 @@ times ``--repeats`` more (``block_until_ready``) and reports
 measured in one process, so every count runs on the same machine. One device is the
 unsharded trainer itself (``mesh.devices=1`` builds no mesh).
 
+With ``--seeds 1,5`` each device count also runs a sweep of that many seeds (one program: the
+learners vmapped over seeds, their worlds folded into one physics batch) and reports
+
+    epoch time ratio = (collect + update time of S seeds) / (that of 1 seed)
+
+the cost of S seeds against one run (an ideal fold of cheap learners is near 1; S separate
+runs would be S).
+
 Usage::
 
     python experiments/bench_scale.py --devices 1,2,4,8 --impl warp --out scale.json
+    python experiments/bench_scale.py --devices 1 --seeds 1,5 --impl warp --out seeds.json
     # CPU, to try it: XLA_FLAGS=--xla_force_host_platform_device_count=4 \\
     #   python experiments/bench_scale.py --devices 1,2,4 --worlds-per-device 2 --steps 4 \\
     #   --updates 4 --batch-per-device 16 --hidden 32 --horizon-steps 40
@@ -40,6 +49,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--devices", default="1,2,4,8", help="comma list of device counts")
     parser.add_argument("--config", default="configs/qc_fql.yaml")
     parser.add_argument("--impl", default="jax", help="env.impl: jax or warp")
+    parser.add_argument("--seeds", default="1", help="comma list of seed counts per sweep")
     parser.add_argument("--worlds-per-device", type=int, default=1024)
     parser.add_argument("--batch-per-device", type=int, default=256)
     parser.add_argument("--steps", type=int, default=20, help="control steps per epoch")
@@ -61,7 +71,8 @@ def _timed(fn, repeats: int) -> list[float]:
     return times
 
 
-def measure(args: argparse.Namespace, devices: int) -> dict:
+def measure(args: argparse.Namespace, devices: int, seeds: int = 1) -> dict:
+    """One (devices, seeds) point: worlds and batch per seed grow with the device count."""
     worlds = args.worlds_per_device * devices
     batch = args.batch_per_device * devices
     overrides = [
@@ -80,8 +91,8 @@ def measure(args: argparse.Namespace, devices: int) -> dict:
         overrides.append(f"env.horizon={args.horizon_steps}")
     cfg = config_lib.load_config(args.config, overrides)
     t0 = time.perf_counter()
-    ph = loop.compile_phases(cfg)
-    state, _ = ph.init(loop.seed_keys((0,)))
+    ph = loop.compile_phases(cfg, seeds)
+    state, _ = ph.init(loop.seed_keys(tuple(range(seeds))))
     share_on, active = jnp.asarray(True), jnp.asarray(args.steps, jnp.int32)
     box = {"state": state}
 
@@ -99,35 +110,44 @@ def measure(args: argparse.Namespace, devices: int) -> dict:
     update_s = statistics.median(_timed(update, args.repeats))
     return {
         "devices": devices,
+        "seeds": seeds,
         "worlds": worlds,
         "batch": batch,
         "setup_s": setup_s,
         "collect_s": collect_s,
         "update_s": update_s,
-        "env_steps_per_s": worlds * args.steps / collect_s,
-        "updates_per_s": args.updates / update_s,
+        "env_steps_per_s": seeds * worlds * args.steps / collect_s,  # over all seeds
+        "updates_per_s": args.updates / update_s,  # each seed's learner takes that many
     }
 
 
 def main() -> None:
     args = parse_args()
     counts = [int(c) for c in args.devices.split(",")]
-    rows = [measure(args, n) for n in counts]
-    base = next((r for r in rows if r["devices"] == 1), None)
+    sweeps = [int(c) for c in args.seeds.split(",")]
+    rows = [measure(args, n, s) for n in counts for s in sweeps]
+    base = next((r for r in rows if r["devices"] == 1 and r["seeds"] == 1), None)
+    epoch = lambda r: r["collect_s"] + r["update_s"]
     for r in rows:
-        if base is not None:
-            n = r["devices"]
+        n, alone = (
+            r["devices"],
+            next((o for o in rows if o["devices"] == r["devices"] and o["seeds"] == 1), None),
+        )
+        note = ""
+        if base is not None and r["seeds"] == 1:
             r["env_efficiency"] = r["env_steps_per_s"] / (n * base["env_steps_per_s"])
             # an update of N devices takes N times the samples: samples/s over N x one's
             r["update_efficiency"] = r["updates_per_s"] / base["updates_per_s"]
-        print(
-            f"{r['devices']} device(s): {r['worlds']} worlds, {r['env_steps_per_s']:,.0f} env "
-            f"steps/s, {r['updates_per_s']:,.1f} updates/s of batch {r['batch']}"
-            + (
+            note = (
                 f", efficiency env {r['env_efficiency']:.2f}, updates {r['update_efficiency']:.2f}"
-                if base is not None
-                else ""
             )
+        if alone is not None and r["seeds"] > 1:
+            r["epoch_time_ratio"] = epoch(r) / epoch(alone)
+            note = f", epoch time {r['epoch_time_ratio']:.2f}x one seed's"
+        print(
+            f"{n} device(s), {r['seeds']} seed(s): {r['worlds']} worlds per seed, "
+            f"{r['env_steps_per_s']:,.0f} env steps/s, {r['updates_per_s']:,.1f} updates/s of "
+            f"batch {r['batch']}{note}"
         )
     result = {
         "device": jax.devices()[0].device_kind,

@@ -12,9 +12,9 @@ demonstrations only), then writes `OUT/table2.md`, `OUT/table2.json` and `OUT/fi
 Each run is one `python -m iil_jax.train` process whose run directory lives under
 `OUT/runs/<method>/<setting>/<seeds>/`. Re-running the same command resumes: a finished run
 (`final_eval.json` present) is kept, an interrupted one continues from its last checkpoint
-(`--resume`), and the report covers whatever has finished. Under `impl=jax` the seeds of a run
-are vmapped in one program (`--seeds`); under `impl=warp` each seed is its own process (MJX's
-Warp backend cannot be vmapped).
+(`--resume`), and the report covers whatever has finished. The seeds of a setting are one
+process (`--seeds`: the learners vmapped over seeds, their worlds folded into one physics batch);
+`--seeds-per-run K` splits them into processes of K seeds where one would not fit in memory.
 
     python experiments/table2.py --out experiments/table2 --impl warp --env-steps 500000
     python experiments/table2.py --out experiments/table2 --report-only      # tables, figure
@@ -71,10 +71,12 @@ def settings_of(method: str) -> dict[str, tuple[str, ...]]:
     return {**SWEEP, **EXTRA.get(method, {})}
 
 
-def plan(methods, seeds, impl: str, only: set[str] | None = None) -> list[dict]:
+def plan(methods, seeds, only: set[str] | None = None, per_run: int = 0) -> list[dict]:
     """Every run of the table: method, setting, overrides, the seeds one process trains
-    (`only`: the settings kept, by name; BC's one setting is always kept)."""
-    groups = [tuple(seeds)] if impl == "jax" else [(s,) for s in seeds]
+    (`per_run` of them, 0: all; `only`: the settings kept, by name; BC's one setting is always
+    kept)."""
+    per_run = per_run or len(seeds)
+    groups = [tuple(seeds[i : i + per_run]) for i in range(0, len(seeds), per_run)]
     runs = []
     for method in methods:
         for setting, overrides in settings_of(method).items():
@@ -313,6 +315,9 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--methods", default=",".join(PAPER))
     p.add_argument("--seeds", default="0,1,2,3,4")
     p.add_argument("--impl", default="jax", choices=("jax", "warp"))
+    p.add_argument(
+        "--seeds-per-run", type=int, default=0, help="seeds one process trains (0: all of them)"
+    )
     p.add_argument("--env-steps", type=int, default=500_000, help="Stage III budget per run")
     p.add_argument("--time-limit-min", type=float, default=0.0, help="per run (0: none)")
     p.add_argument(
@@ -337,6 +342,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     unknown = set(args.settings.split(",")) - names - {""}
     if unknown:
         p.error(f"--settings: unknown {', '.join(sorted(unknown))}; known: {', '.join(names)}")
+    if args.seeds_per_run < 0:
+        p.error(f"--seeds-per-run must be >= 0, got {args.seeds_per_run}")
     if args.env_steps < 1:
         p.error(f"--env-steps must be >= 1, got {args.env_steps}")
     return args
@@ -346,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     out = Path(args.out).absolute()
     only = set(args.settings.split(",")) - {""}
-    runs = plan(args.methods.split(","), args.seed_list, args.impl, only)
+    runs = plan(args.methods.split(","), args.seed_list, only, args.seeds_per_run)
     if not args.report_only:
         train_all(runs, out, args)
     table = summarise(runs, out)

@@ -32,25 +32,30 @@ TINY = [
 
 
 def test_every_method_gets_the_same_sweep_and_bc_its_demonstrations_only():
-    runs = table2.plan(list(table2.PAPER), [0, 1], "warp")
+    runs = table2.plan(list(table2.PAPER), [0, 1], per_run=1)
     by = {}
     for r in runs:
         by.setdefault(r["method"], set()).add(r["setting"])
-        assert len(r["seeds"]) == 1  # warp: one process per seed
+        assert len(r["seeds"]) == 1  # --seeds-per-run 1: one process per seed
     for method in ("qc_fql", "qc_fql_no_interv", "fql_h1"):
         assert by[method] == set(table2.SWEEP)
     assert by["hil_serl"] == set(table2.SWEEP) | set(table2.EXTRA["hil_serl"])
     assert by["bc"] == {"demos"}
     assert len({r["key"] for r in runs}) == len(runs)
-    # impl=jax vmaps the seeds of a run in one process; --settings keeps BC's one setting
-    folded = table2.plan(["bc", "qc_fql"], [0, 1], "jax", {"utd200"})
-    assert [(r["setting"], r["seeds"]) for r in folded] == [("demos", (0, 1)), ("utd200", (0, 1))]
+    # by default a setting's seeds are one process; --settings keeps BC's one setting
+    folded = table2.plan(["bc", "qc_fql"], [0, 1, 2], {"utd200"})
+    assert [(r["setting"], r["seeds"]) for r in folded] == [
+        ("demos", (0, 1, 2)),
+        ("utd200", (0, 1, 2)),
+    ]
+    pairs = table2.plan(["bc"], [0, 1, 2], per_run=2)
+    assert [r["seeds"] for r in pairs] == [(0, 1), (2,)]
 
 
 def test_a_run_gets_the_shared_its_methods_and_its_settings_overrides_in_that_order(tmp_path):
     args = table2.parse(["--out", "x", "--set", "env.num_envs=8", "bc:agent.policy.horizon=5",
                          "qc_fql:train.updates_per_epoch=7", "--env-steps", "40"])  # fmt: skip
-    bc, ours = table2.plan(["bc", "qc_fql"], [0], "jax", {"utd2000"})
+    bc, ours = table2.plan(["bc", "qc_fql"], [0], {"utd2000"})
     sets = lambda run: table2.command(run, tmp_path, args)[8:]  # what follows --set
     assert "agent.policy.horizon=5" in sets(bc) and "train.online_steps=40" not in sets(bc)
     assert "train.updates_per_epoch=7" not in sets(bc)

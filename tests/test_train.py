@@ -85,8 +85,9 @@ def test_bad_seeds_and_resumes_are_rejected(tmp_path, capsys):
         with pytest.raises(config_lib.ConfigError, match="--seeds"):
             train.parse_seeds(seeds)
     assert train.parse_seeds("0-3") == (0, 1, 2, 3)
-    assert train.main(["--seeds", "0,1", "--set", "env.impl=warp", "--no-compile-cache"]) == 2
-    assert "warp" in capsys.readouterr().err
+    warp_map = ["--seeds", "0,1", "--set", "env.impl=warp", "env.batch_mode=map"]
+    assert train.main([*warp_map, "--no-compile-cache"]) == 2
+    assert "env.batch_mode=vmap" in capsys.readouterr().err
     assert train.main(["--resume", str(tmp_path), "--no-compile-cache"]) == 2
     assert "no checkpoints found" in capsys.readouterr().err
 

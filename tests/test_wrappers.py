@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from iil_jax.envs import BatchEnv, EnvConfig, InitialCondition, WindowInsertionEnv
-from iil_jax.envs.wrappers import resolve_batch_mode
+from iil_jax.envs.wrappers import SeedFoldedEnv, resolve_batch_mode
 
 
 @pytest.fixture(scope="module")
@@ -106,3 +106,59 @@ def test_sized_batches_get_a_warp_contact_buffer_that_holds_them():
     assert BatchEnv.sized(env, 2).env is env  # no copy when the buffer suffices
     jax_env = WindowInsertionEnv(EnvConfig(num_envs=2))
     assert BatchEnv.sized(jax_env, 5).env is jax_env  # the JAX impl has no shared buffer
+
+
+def _folded_rollout(impl: str, batch_mode: str, seeds: int = 2, worlds: int = 2, steps: int = 3):
+    """(folded, per seed alone): reset + `steps` steps of random actions of `seeds` seeds'
+    worlds, once vmapped over seeds through a `SeedFoldedEnv`, once each seed alone; the first
+    world's episode ends at the first step, so the fold's auto-reset is exercised."""
+    cfg = EnvConfig(impl=impl, num_envs=worlds, batch_mode=batch_mode, horizon=steps + 2)
+    env = WindowInsertionEnv(cfg)
+    local = BatchEnv.sized(env, worlds)
+    folded = SeedFoldedEnv(local, BatchEnv.sized(env, seeds * worlds), seeds)
+    keys = jax.random.split(jax.random.key(7), seeds)
+    actions = jax.random.uniform(jax.random.key(8), (steps, seeds, worlds, 7), minval=-1, maxval=1)
+    actions = actions.at[..., 6].set(1.0)  # suction held: no episode ends by a drop
+
+    def roll(batch, key, acts):
+        state = batch.reset(key)
+        info = {**state.info, "step": state.info["step"].at[0].set(cfg.horizon - 1)}
+
+        def body(s, a):
+            s = batch.step(s, a)
+            return s, (s.obs, s.reward, s.done, s.data.qpos, s.data.qvel, s.info["step"])
+
+        return jax.lax.scan(body, state.replace(info=info), acts)[1]
+
+    sweep = jax.jit(jax.vmap(chex.assert_max_traces(lambda k, a: roll(folded, k, a), n=1), (0, 1)))
+    got = sweep(keys, actions)
+    jax.block_until_ready(sweep(keys, actions))  # no retrace
+    alone = jax.jit(lambda k, a: roll(local, k, a))
+    return got, [alone(keys[s], actions[:, s]) for s in range(seeds)]
+
+
+def _assert_folded_equal(got, want, atol: float):
+    # the seeds start elsewhere, so a mix-up of their worlds could not pass the tolerance
+    qpos = [np.asarray(w[3]) for w in want]
+    assert np.abs(qpos[0] - qpos[1]).max() > 10 * max(atol, 1e-6)
+    for s, ws in enumerate(want):
+        mine = jax.tree.map(lambda g, s=s: g[s], got)
+        jax.tree.map(lambda g, w: np.testing.assert_allclose(g, w, atol=atol, rtol=0), mine, ws)
+    steps = np.asarray(got[-1])  # [S, T, worlds] step counters: the timed-out world restarted
+    assert steps[:, -1, 0].tolist() == [2, 2] and steps[:, -1, 1].tolist() == [3, 3]
+
+
+def test_folded_seeds_step_as_each_seed_alone():
+    """Two seeds' worlds folded into one batch (the JAX impl, one world at a time on CPU) take
+    the steps each seed takes alone, resets included."""
+    _assert_folded_equal(*_folded_rollout("jax", "auto"), atol=0.0)
+
+
+@pytest.mark.slow  # Warp's kernels compile for the CPU
+def test_folded_seeds_under_warp_step_as_each_seed_alone():
+    """Under Warp the seeds' worlds are one Warp batch (vmapped, as on a GPU). Warp's solver is
+    not bitwise deterministic and a batch of 4 worlds reduces in another order than one of 2:
+    joint velocities were seen 1.4e-5 apart after 2 steps, the flange force feature (log-scaled,
+    near zero in free motion) 3.7e-4."""
+    pytest.importorskip("warp")
+    _assert_folded_equal(*_folded_rollout("warp", "vmap"), atol=1e-3)

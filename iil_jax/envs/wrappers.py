@@ -21,7 +21,9 @@ batch on the rare step where more worlds finish at once.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -196,3 +198,111 @@ class ShardedBatchEnv:
 
     def step(self, state: State, action: jax.Array) -> State:
         return self._per_device(self.local.step, state, action)
+
+
+class SeedFoldedEnv:
+    """`BatchEnv`'s interface for one seed's `local.num_envs` worlds that, vmapped over a sweep's
+    `num_seeds` seeds, steps all their worlds as one batch of `folded` (``num_seeds *
+    local.num_envs`` worlds, seed-major): one MJX batch, or one Warp batch, for the sweep.
+
+    Under ``impl=warp`` a vmapped seed axis cannot be stepped, as the contact buffers are shared
+    by the worlds of one batch; folded, every seed's worlds are worlds of one batch. Each world
+    keeps its own key, state and actions, so its steps are those it takes in a run alone. Called
+    outside a seed vmap (one seed), it is `local`."""
+
+    def __init__(self, local: Any, folded: Any, num_seeds: int):
+        if folded.num_envs != local.num_envs * num_seeds:
+            raise ValueError(
+                f"folded batch of {folded.num_envs} worlds for {num_seeds} seeds of "
+                f"{local.num_envs}: need {local.num_envs * num_seeds}"
+            )
+        self.local, self.folded, self.num_seeds = local, folded, num_seeds
+        self.env = local.env
+        self.num_envs = local.num_envs
+        self.batch_mode = local.batch_mode
+
+    @functools.cached_property
+    def _templates(self) -> tuple[State, State]:
+        """Shapes of one seed's state and of the folded batch's (``jax.eval_shape``). Under
+        Warp their static fields differ (the contact buffer's size), so the folded state is
+        rebuilt in the folded structure rather than reshaped in place."""
+        local = jax.eval_shape(self.local.reset, jax.random.key(0))
+        return local, jax.eval_shape(self.folded.reset, jax.random.key(0))
+
+    def _fold(self, name: str, *args):
+        local_fn, folded_fn = getattr(self.local, name), getattr(self.folded, name)
+        seeds = self.num_seeds
+
+        @jax.custom_batching.custom_vmap
+        def call(*a):
+            return local_fn(*a)
+
+        @call.def_vmap
+        def per_seed(axis_size, in_batched, *a):
+            if axis_size != seeds:
+                raise ValueError(
+                    f"SeedFoldedEnv.{name} vmapped over {axis_size}, built for {seeds} seeds"
+                )
+            local_t, folded_t = self._templates
+            a = [
+                jax.tree.map(lambda x, b: x if b else jnp.broadcast_to(x, (seeds, *x.shape)), x, b)
+                for x, b in zip(a, in_batched, strict=True)
+            ]
+            flat = [_fold_state(x, folded_t) if isinstance(x, State) else _fold_tree(x) for x in a]
+            out = _unfold_state(folded_fn(*flat), local_t, seeds)
+            return out, jax.tree.map(lambda _: True, out)
+
+        return call(*args)
+
+    def reset(self, key: jax.Array, init: InitialCondition | None = None) -> State:
+        return self.reset_worlds(jax.random.split(key, self.num_envs), init)
+
+    def reset_worlds(self, keys: jax.Array, init: InitialCondition | None = None) -> State:
+        if init is None:
+            return self._fold("reset_worlds", keys)
+        return self._fold("reset_worlds", keys, init)
+
+    def step_worlds(self, state: State, action: jax.Array) -> State:
+        return self._fold("step_worlds", state, action)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        return self._fold("step", state, action)
+
+
+def _fold_tree(tree: Any) -> Any:
+    """Leaves ``[S, n, ...]`` -> ``[S * n, ...]`` (seed-major)."""
+    return jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), tree)
+
+
+def _fold_state(state: State, folded: State) -> State:
+    """The seeds' states (leaves ``[S, ...]``) as one state of the folded batch, in the structure
+    of `folded` (its shapes): a leaf of every world, or of Warp's contact buffer sized for the
+    worlds, is laid out seed-major; a leaf of one fixed size (Warp's contact counter, per-step
+    scratch) is taken from the first seed."""
+
+    def fold(x, t):
+        if x.ndim >= 2 and t.shape == (x.shape[0] * x.shape[1], *x.shape[2:]):
+            return x.reshape(t.shape)
+        if t.shape == x.shape[1:]:
+            return x[0]
+        raise ValueError(f"cannot fold a state leaf {x.shape} into the folded batch's {t.shape}")
+
+    leaves, _ = jax.tree.flatten(state)
+    want, treedef = jax.tree.flatten(folded)
+    return jax.tree.unflatten(treedef, [fold(x, t) for x, t in zip(leaves, want, strict=True)])
+
+
+def _unfold_state(state: State, local: State, seeds: int) -> State:
+    """The inverse of `_fold_state`: the folded batch's state as ``[S, ...]`` states in the
+    structure of `local` (one seed's shapes); a fixed-size leaf is given to every seed."""
+
+    def unfold(y, t):
+        if t.ndim >= 1 and y.shape == (seeds * t.shape[0], *t.shape[1:]):
+            return y.reshape((seeds, *t.shape))
+        if y.shape == t.shape:
+            return jnp.broadcast_to(y, (seeds, *t.shape))
+        raise ValueError(f"cannot unfold a state leaf {y.shape} into one seed's {t.shape}")
+
+    leaves, _ = jax.tree.flatten(state)
+    want, treedef = jax.tree.flatten(local)
+    return jax.tree.unflatten(treedef, [unfold(y, t) for y, t in zip(leaves, want, strict=True)])

@@ -27,6 +27,7 @@ import numpy as np
 
 from iil_jax import checkpoint, sharding
 from iil_jax import config as config_lib
+from iil_jax.envs.wrappers import resolve_batch_mode
 from iil_jax.outputs import RunLogger
 from iil_jax.training import evaluator, phases
 from iil_jax.training.phases import TrainState
@@ -56,18 +57,9 @@ class Phases:
 @functools.lru_cache(maxsize=4)
 def compile_phases(cfg: config_lib.Config, num_seeds: int = 1) -> Phases:
     """The jitted phases for `cfg` (cached: a resumed or repeated run compiles nothing new)."""
-    if num_seeds > 1 and cfg.env.impl == "warp":
-        # Warp keeps contact buffers shared by all worlds of one model; a vmapped seed axis over
-        # them is not supported by MJX
-        raise config_lib.ConfigError(
-            "--seeds with env.impl='warp' is not supported (Warp's contact buffers cannot be "
-            "vmapped); use env.impl=jax or one seed per run"
-        )
-    if num_seeds > 1 and cfg.env.render_cull:
-        # under the seed vmap the renderer's batch-wide cond would run both of its sides
-        cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, render_cull=False))
     mesh, specs, place = _layout(cfg, num_seeds)
-    p = phases.protocol(cfg, split_worlds=num_seeds == 1)
+    # a sweep's envs fold its seeds' worlds into one batch (`SeedFoldedEnv`)
+    p = phases.protocol(cfg, split_worlds=num_seeds == 1, num_seeds=num_seeds)
 
     # The jitted programs return only what a phase changes, so the buffers it merely reads are
     # never copied; the wrappers below put the state back together.
@@ -160,6 +152,13 @@ def _layout(cfg: config_lib.Config, num_seeds: int) -> tuple[Any, Callable, Call
             raise config_lib.ConfigError(
                 f"--seeds: {num_seeds} seeds do not split over mesh.devices={mesh.size}"
             )
+    if num_seeds > 1 and cfg.env.impl == "warp" and resolve_batch_mode(cfg.env.batch_mode) == "map":
+        # one seed's worlds stepped one at a time hold a contact buffer each: no Warp batch to
+        # fold the seeds' worlds into
+        raise config_lib.ConfigError(
+            "--seeds with env.impl='warp' folds the seeds' worlds into one Warp batch: set "
+            "env.batch_mode=vmap (the default on a GPU)"
+        )
     if num_seeds > 1:
         specs = lambda state: jax.tree.map(lambda _: sharding.split(0), state)
     else:
@@ -222,7 +221,7 @@ def device_memory() -> dict[str, float]:
 
 def abstract_state(cfg: config_lib.Config, num_seeds: int = 1) -> TrainState:
     """Shapes and dtypes of the `TrainState` of `cfg` (``jax.eval_shape``: nothing runs)."""
-    p = phases.protocol(cfg, split_worlds=num_seeds == 1)
+    p = phases.protocol(cfg, split_worlds=num_seeds == 1, num_seeds=num_seeds)
     init = functools.partial(phases.init, p)
     if num_seeds > 1:
         init = jax.vmap(init, in_axes=(0, None))

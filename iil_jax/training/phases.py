@@ -28,7 +28,7 @@ from iil_jax import sharding
 from iil_jax.agents import AGENTS
 from iil_jax.data import demo_format, replay
 from iil_jax.envs import ACTION_DIM, BatchEnv, WindowInsertionEnv
-from iil_jax.envs.wrappers import ShardedBatchEnv
+from iil_jax.envs.wrappers import SeedFoldedEnv, ShardedBatchEnv
 from iil_jax.installer import sharing
 from iil_jax.installer.config import HUMAN_AIM
 from iil_jax.installer.expert import Installer
@@ -65,9 +65,9 @@ class Protocol:
 
     cfg: config_lib.Config
     env: WindowInsertionEnv
-    batch_env: BatchEnv | ShardedBatchEnv  # the training worlds, cfg.env.num_envs
-    demo_env: BatchEnv  # Stage I's demo worlds (at most num_demos)
-    eval_env: BatchEnv | ShardedBatchEnv  # held-out episodes, one per world
+    batch_env: BatchEnv | ShardedBatchEnv | SeedFoldedEnv  # the training worlds, cfg.env.num_envs
+    demo_env: BatchEnv | SeedFoldedEnv  # Stage I's demo worlds (at most num_demos)
+    eval_env: BatchEnv | ShardedBatchEnv | SeedFoldedEnv  # held-out episodes, one per world
     installer: Installer
     demonstrator: Installer
     control: sharing.ControlSharing
@@ -93,16 +93,22 @@ class Protocol:
 
 
 @functools.lru_cache(maxsize=8)
-def protocol(cfg: config_lib.Config, split_worlds: bool = True) -> Protocol:
+def protocol(cfg: config_lib.Config, split_worlds: bool = True, num_seeds: int = 1) -> Protocol:
     """The `Protocol` of `cfg` (cached: the same config builds its model and envs once). With
     `split_worlds` and a mesh of several devices (``mesh.devices``), the training worlds and the
-    held-out episodes are split over it (`sharding`); a seed sweep splits its seeds instead."""
+    held-out episodes are split over it (`sharding`). For a sweep of `num_seeds` seeds the envs
+    fold the seeds' worlds into one batch (`SeedFoldedEnv`), split over the mesh, if any, as the
+    seeds are."""
     env = WindowInsertionEnv(cfg.env)
-    mesh = sharding.make_mesh(cfg.mesh) if split_worlds else None
-    benv = BatchEnv(env) if mesh is None else _split_envs(env, cfg.env.num_envs, mesh)
-    eval_env = BatchEnv.sized(env, cfg.train.eval_episodes)
-    if mesh is not None and cfg.train.eval_episodes % mesh.size == 0:
-        eval_env = _split_envs(env, cfg.train.eval_episodes, mesh)
+    mesh = sharding.make_mesh(cfg.mesh) if split_worlds or num_seeds > 1 else None
+    if num_seeds > 1:
+        fold = lambda n: _folded_envs(env, n, num_seeds, mesh)
+        benv, eval_env, mesh = fold(cfg.env.num_envs), fold(cfg.train.eval_episodes), None
+    else:
+        benv = BatchEnv(env) if mesh is None else _split_envs(env, cfg.env.num_envs, mesh)
+        eval_env = BatchEnv.sized(env, cfg.train.eval_episodes)
+        if mesh is not None and cfg.train.eval_episodes % mesh.size == 0:
+            eval_env = _split_envs(env, cfg.train.eval_episodes, mesh)
     installer = Installer.make(env, cfg.installer)
     # Stage I's expert aims like a person unless told otherwise; takeovers use cfg.installer
     demo_cfg = cfg.installer
@@ -111,7 +117,10 @@ def protocol(cfg: config_lib.Config, split_worlds: bool = True) -> Protocol:
     # Stage I keeps num_demos episodes, as the paper's installer gives: a few demo worlds run
     # long enough for each to finish its share (an episode lasts at most a horizon), and
     # replay.from_episodes keeps their first episodes, not every restart after a seat
-    demo_env = BatchEnv(env, min(benv.num_envs, cfg.train.num_demos))
+    demo_worlds = min(benv.num_envs, cfg.train.num_demos)
+    demo_env = BatchEnv(env, demo_worlds)
+    if num_seeds > 1:
+        demo_env = _folded_envs(env, demo_worlds, num_seeds, sharding.make_mesh(cfg.mesh))
     agent_cfg = cfg.agent
     return Protocol(
         cfg=cfg,
@@ -129,6 +138,16 @@ def protocol(cfg: config_lib.Config, split_worlds: bool = True) -> Protocol:
         demo_steps=math.ceil(cfg.train.num_demos / demo_env.num_envs) * cfg.env.horizon,
         mesh=mesh,
     )
+
+
+def _folded_envs(
+    env: WindowInsertionEnv, num_envs: int, num_seeds: int, mesh: Any
+) -> SeedFoldedEnv:
+    """`num_envs` worlds per seed, the seeds' worlds stepped as one batch; on a mesh (whose size
+    divides the seeds) each device steps the worlds of its seeds."""
+    total = num_envs * num_seeds
+    folded = BatchEnv.sized(env, total) if mesh is None else _split_envs(env, total, mesh)
+    return SeedFoldedEnv(BatchEnv.sized(env, num_envs), folded, num_seeds)
 
 
 def _split_envs(env: WindowInsertionEnv, num_envs: int, mesh: Any) -> ShardedBatchEnv:
