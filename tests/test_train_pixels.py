@@ -79,13 +79,14 @@ def test_tiny_pixel_run_of_the_full_method_writes_every_output(tmp_path):
     assert final["eval/episodes"] == 2 and 0.0 <= final["eval/success_rate"] <= 1.0
 
 
-def test_seed_sweeps_render_without_culling():
-    """Under a vmapped seed axis the renderer's batch-wide cond would run both sides, so a
-    pixel sweep draws every geom (the images are the same either way)."""
+def test_seed_sweeps_keep_culling_as_their_worlds_render_as_one_batch():
+    """A sweep's physics and images are the folded batch of all its seeds' worlds, rendered
+    outside the seed vmap, so the renderer's batch-wide cull decision stays a real branch."""
+    from iil_jax.envs.wrappers import SeedFoldedEnv
     from iil_jax.training import loop
 
     cfg = config_lib.load_config("configs/qc_fql_pixels.yaml", ["env.num_envs=2"])
-    one = loop.compile_phases(cfg, 1).protocol.env.renderer
-    two = loop.compile_phases(cfg, 2).protocol.env.renderer
-    assert any(ids.size for ids in one.culled)
-    assert not any(ids.size for ids in two.culled)
+    p = loop.compile_phases(cfg, 2).protocol
+    assert any(ids.size for ids in p.env.renderer.culled)
+    assert isinstance(p.batch_env, SeedFoldedEnv) and p.batch_env.num_envs == 2
+    assert p.batch_env.folded.num_envs == 4 and p.batch_env.folded.env.renderer is not None

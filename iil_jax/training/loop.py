@@ -340,13 +340,14 @@ class _Session:
         b = self.ph.protocol.num_envs
         env_steps += b * active
         out, info = jax.device_get((out, info))
-        out = jax.tree.map(lambda x, n=active: x[:n], out)  # the steps this epoch took
+        # the steps this epoch took, cut per seed: a sweep's records lead with the seed axis
+        out = [jax.tree.map(lambda x, n=active: x[:n], part) for part in self.per_seed(out)]
         rate = b * active / (time.perf_counter() - t0)
         t_update = time.perf_counter() - t0 - t_collect  # with the metrics' transfer
         memory = device_memory()
         stage = "warmup" if warm else "online"
         rows = []
-        parts = (self.seeds, self.per_seed(out), self.per_seed(info), self.steps_of(state))
+        parts = (self.seeds, out, self.per_seed(info), self.steps_of(state))
         for seed, part, extra, steps in zip(*parts, strict=True):
             extra = dict(extra)
             extra["train/gradient_steps"] = steps
