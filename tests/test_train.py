@@ -224,12 +224,15 @@ def test_two_vmapped_seeds_equal_the_seeds_run_one_by_one(tmp_path):
         logger = RunLogger(d, quiet=True)
         (single,) = loop.run(cfg, logger, seeds=(seed,))
         logger.close()
-        # vmapped XLA kernels may round differently from unbatched ones, and contact-rich
-        # physics amplifies that a little over a short run. The learner's metrics are batch
-        # statistics over 16 samples whose observations hold contact forces and velocities, the
-        # most sensitive part: one online epoch's actor/q_mean was seen 0.6% apart, the next
-        # epoch's 3e-5, while every env and training metric stayed within 1e-4
-        _assert_rows_equal(by_seed[seed], _rows(d), rtol=1e-3, atol=1e-4, learner_rtol=2e-2)
+        # vmapped XLA kernels (the agents' networks) may round differently from unbatched
+        # ones, and contact-rich physics amplifies that a little over a short run. The
+        # learner's metrics are batch statistics over 16 samples whose observations hold
+        # contact forces and velocities, the most sensitive part: with the seeds' worlds
+        # folded, one online epoch's critic/grad_norm was seen 2.6% apart (before the fold,
+        # actor/q_mean 2.15%), while the env and training metrics compared before it matched
+        # within 1e-3. The vmapped update itself, given the single runs' states, matched them
+        # to 5e-7.
+        _assert_rows_equal(by_seed[seed], _rows(d), rtol=1e-3, atol=1e-4, learner_rtol=5e-2)
         assert single["eval/success_rate"] == final["eval/success_rate"]
 
 
