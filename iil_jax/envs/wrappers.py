@@ -162,7 +162,31 @@ def _with_terminal_obs(state: State) -> State:
     return state.replace(info={**state.info, "terminal_obs": state.obs})
 
 
-class ShardedBatchEnv:
+class _WrappedBatchEnv:
+    """`BatchEnv`'s interface over `self.local`, each call routed through `_apply(name, *args)`."""
+
+    local: BatchEnv
+    num_envs: int
+
+    def _apply(self, name: str, *args) -> State:
+        raise NotImplementedError
+
+    def reset(self, key: jax.Array, init: InitialCondition | None = None) -> State:
+        return self.reset_worlds(jax.random.split(key, self.num_envs), init)
+
+    def reset_worlds(self, keys: jax.Array, init: InitialCondition | None = None) -> State:
+        if init is None:
+            return self._apply("reset_worlds", keys)
+        return self._apply("reset_worlds", keys, init)
+
+    def step_worlds(self, state: State, action: jax.Array) -> State:
+        return self._apply("step_worlds", state, action)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        return self._apply("step", state, action)
+
+
+class ShardedBatchEnv(_WrappedBatchEnv):
     """`BatchEnv`'s interface over worlds split across the devices of `mesh` (axis
     `sharding.AXIS`): each device resets and steps its own slice with `local`, a `BatchEnv` of
     ``num_envs / devices`` worlds (one MJX batch, or one Warp batch, per device) under
@@ -175,32 +199,19 @@ class ShardedBatchEnv:
         self.num_envs = local.num_envs * mesh.size
         self.batch_mode = local.batch_mode
 
-    def _per_device(self, fn: Callable, *args):
+    def _apply(self, name: str, *args) -> State:
         spec = PartitionSpec(AXIS)
         # every input and output is split by world, so no value is claimed to be the same on
         # every device and the checks of such claims (check_vma) have nothing to check; the
         # env's own scans start from constants, which those checks would reject
         per_device = jax.shard_map(
-            fn, mesh=self.mesh, in_specs=spec, out_specs=spec, check_vma=False
-        )
+            getattr(self.local, name), mesh=self.mesh, in_specs=spec, out_specs=spec,
+            check_vma=False,
+        )  # fmt: skip
         return per_device(*args)
 
-    def reset(self, key: jax.Array, init: InitialCondition | None = None) -> State:
-        return self.reset_worlds(jax.random.split(key, self.num_envs), init)
 
-    def reset_worlds(self, keys: jax.Array, init: InitialCondition | None = None) -> State:
-        if init is None:
-            return self._per_device(self.local.reset_worlds, keys)
-        return self._per_device(self.local.reset_worlds, keys, init)
-
-    def step_worlds(self, state: State, action: jax.Array) -> State:
-        return self._per_device(self.local.step_worlds, state, action)
-
-    def step(self, state: State, action: jax.Array) -> State:
-        return self._per_device(self.local.step, state, action)
-
-
-class SeedFoldedEnv:
+class SeedFoldedEnv(_WrappedBatchEnv):
     """`BatchEnv`'s interface for one seed's `local.num_envs` worlds that, vmapped over a sweep's
     `num_seeds` seeds, steps all their worlds as one batch of `folded` (``num_seeds *
     local.num_envs`` worlds, seed-major): one MJX batch, or one Warp batch, for the sweep.
@@ -229,7 +240,7 @@ class SeedFoldedEnv:
         local = jax.eval_shape(self.local.reset, jax.random.key(0))
         return local, jax.eval_shape(self.folded.reset, jax.random.key(0))
 
-    def _fold(self, name: str, *args):
+    def _apply(self, name: str, *args) -> State:
         local_fn, folded_fn = getattr(self.local, name), getattr(self.folded, name)
         seeds = self.num_seeds
 
@@ -253,20 +264,6 @@ class SeedFoldedEnv:
             return out, jax.tree.map(lambda _: True, out)
 
         return call(*args)
-
-    def reset(self, key: jax.Array, init: InitialCondition | None = None) -> State:
-        return self.reset_worlds(jax.random.split(key, self.num_envs), init)
-
-    def reset_worlds(self, keys: jax.Array, init: InitialCondition | None = None) -> State:
-        if init is None:
-            return self._fold("reset_worlds", keys)
-        return self._fold("reset_worlds", keys, init)
-
-    def step_worlds(self, state: State, action: jax.Array) -> State:
-        return self._fold("step_worlds", state, action)
-
-    def step(self, state: State, action: jax.Array) -> State:
-        return self._fold("step", state, action)
 
 
 def _fold_tree(tree: Any) -> Any:

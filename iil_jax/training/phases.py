@@ -101,9 +101,9 @@ def protocol(cfg: config_lib.Config, split_worlds: bool = True, num_seeds: int =
     seeds are."""
     env = WindowInsertionEnv(cfg.env)
     mesh = sharding.make_mesh(cfg.mesh) if split_worlds or num_seeds > 1 else None
+    fold = lambda n: _folded_envs(env, n, num_seeds, mesh)
     if num_seeds > 1:
-        fold = lambda n: _folded_envs(env, n, num_seeds, mesh)
-        benv, eval_env, mesh = fold(cfg.env.num_envs), fold(cfg.train.eval_episodes), None
+        benv, eval_env = fold(cfg.env.num_envs), fold(cfg.train.eval_episodes)
     else:
         benv = BatchEnv(env) if mesh is None else _split_envs(env, cfg.env.num_envs, mesh)
         eval_env = BatchEnv.sized(env, cfg.train.eval_episodes)
@@ -118,9 +118,7 @@ def protocol(cfg: config_lib.Config, split_worlds: bool = True, num_seeds: int =
     # long enough for each to finish its share (an episode lasts at most a horizon), and
     # replay.from_episodes keeps their first episodes, not every restart after a seat
     demo_worlds = min(benv.num_envs, cfg.train.num_demos)
-    demo_env = BatchEnv(env, demo_worlds)
-    if num_seeds > 1:
-        demo_env = _folded_envs(env, demo_worlds, num_seeds, sharding.make_mesh(cfg.mesh))
+    demo_env = BatchEnv(env, demo_worlds) if num_seeds == 1 else fold(demo_worlds)
     agent_cfg = cfg.agent
     return Protocol(
         cfg=cfg,
@@ -136,7 +134,7 @@ def protocol(cfg: config_lib.Config, split_worlds: bool = True, num_seeds: int =
         discount=agent_cfg.discount,
         batch_size=agent_cfg.batch_size,
         demo_steps=math.ceil(cfg.train.num_demos / demo_env.num_envs) * cfg.env.horizon,
-        mesh=mesh,
+        mesh=mesh if num_seeds == 1 else None,  # a sweep splits its seeds, not its worlds
     )
 
 
