@@ -236,6 +236,29 @@ def test_two_vmapped_seeds_equal_the_seeds_run_one_by_one(tmp_path):
         assert single["eval/success_rate"] == final["eval/success_rate"]
 
 
+@pytest.mark.slow  # ~8 min on 2 CPU cores: Warp's kernels compile for the CPU
+def test_a_warp_sweep_runs_every_phase_with_the_seeds_worlds_in_one_batch(tmp_path):
+    """A sweep under impl=warp, Stage I to the final evaluation: the seeds' worlds are one Warp
+    batch, and Warp's shared contact buffers leave the seed vmap unbatched, in one seed's size
+    (batched, they once escaped it as tracers and Stage I failed)."""
+    pytest.importorskip("warp")
+    cfg = _tiny_config(tmp_path, "env.impl=warp", "env.batch_mode=vmap")
+    logger = RunLogger(tmp_path, quiet=True)
+    finals = loop.run(cfg, logger, seeds=(0, 1))
+    logger.close()
+    assert len(finals) == 2 and all(0.0 <= f["eval/success_rate"] <= 1.0 for f in finals)
+    rows = _rows(tmp_path)
+    assert {r["seed"] for r in rows if r["stage"] == "final"} == {0, 1}
+    losses = [r["critic/loss"] for r in rows if "critic/loss" in r]
+    assert len(losses) >= 4 and np.isfinite(losses).all()  # 2 online epochs of 2 seeds
+    state, _ = loop.compile_phases(cfg, 2).init(loop.seed_keys((0, 1)))  # compiled already
+    data = state.collector.share.env.data
+    n = cfg.env.num_envs
+    assert data.qpos.shape[:2] == (2, n)  # per world: seed-major
+    assert data._impl.contact__dist.shape == (n * cfg.env.warp_contacts_per_world,)
+    assert data._impl.nacon.shape == (1,)
+
+
 def run_main(config: str, overrides: list[str], tmp_path) -> Path:
     """`python -m iil_jax.train --config CONFIG --set ...` into tmp_path; checks that it exits 0
     and writes every run output; returns the run directory."""

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from iil_jax.envs import BatchEnv, EnvConfig, InitialCondition, WindowInsertionEnv
+from iil_jax.envs.mjx_data import shared_leaves
 from iil_jax.envs.wrappers import SeedFoldedEnv, resolve_batch_mode
 
 
@@ -106,6 +107,25 @@ def test_sized_batches_get_a_warp_contact_buffer_that_holds_them():
     assert BatchEnv.sized(env, 2).env is env  # no copy when the buffer suffices
     jax_env = WindowInsertionEnv(EnvConfig(num_envs=2))
     assert BatchEnv.sized(jax_env, 5).env is jax_env  # the JAX impl has no shared buffer
+
+
+def test_a_folded_warp_state_leaves_the_seed_vmap_with_its_shared_buffers_unbatched():
+    """MJX passes Warp's shared contact buffers through vmap as they are: a seed-batched one
+    escaped the sweep's vmap as a tracer and failed Stage I on a GPU. They leave it in one
+    seed's size, every per-world leaf with the seed axis in front."""
+    pytest.importorskip("warp")  # the warp extra; traced on CPU, never stepped
+    env = WindowInsertionEnv(EnvConfig(impl="warp", num_envs=2, batch_mode="vmap"))
+    folded = SeedFoldedEnv(BatchEnv.sized(env, 2), BatchEnv.sized(env, 6), 3)
+    keys = jax.random.split(jax.random.key(0), 3)
+    with jax.checking_leaks():
+        state = jax.eval_shape(jax.vmap(folded.reset), keys)
+    impl = state.data._impl
+    assert state.data.qpos.shape[:2] == (3, 2) and state.obs["proprio"].shape[:2] == (3, 2)
+    assert impl.contact__dist.shape == (2 * env.cfg.warp_contacts_per_world,)
+    assert impl.nacon.shape == (1,)
+    shared = shared_leaves(state)
+    assert shared.data._impl.contact__dist and not shared.data.qpos
+    assert not any(jax.tree.leaves(shared_leaves(state.obs)))
 
 
 def _folded_rollout(impl: str, batch_mode: str, seeds: int = 2, worlds: int = 2, steps: int = 3):

@@ -5,11 +5,13 @@ in buffers shared by all worlds (outside vmap) while the constraint rows are per
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
+from mujoco.mjx.warp.types import DATA_NON_VMAP
 
 from iil_jax.envs import scene
 
@@ -51,8 +53,6 @@ def where_data(pred: jax.Array, a: mjx.Data, b: mjx.Data) -> mjx.Data:
     worlds and outside vmap; they are per-step scratch, so `b`'s are kept as they are."""
     if hasattr(a._impl, "contact"):  # JAX impl: every field is per world
         return jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
-    from mujoco.mjx.warp.types import DATA_NON_VMAP
-
     pick = lambda x, y: jnp.where(pred, x, y)
     impl = {
         f.name: getattr(b._impl, f.name)
@@ -66,3 +66,16 @@ def where_data(pred: jax.Array, a: mjx.Data, b: mjx.Data) -> mjx.Data:
         if f.name != "_impl"
     }
     return b.replace(**public, _impl=b._impl.replace(**impl))
+
+
+def shared_leaves(tree: Any) -> Any:
+    """`tree`'s structure with True at the leaves of Warp's buffers shared by all worlds of a
+    batch (the contacts and their counters) wherever an impl=warp `mjx.Data` sits in it, False
+    elsewhere. `jax.vmap` passes these through unbatched (MJX registers Warp's data so), so a
+    value batched over anything else must never be stored in them."""
+
+    def shared(path, _):
+        names = [k.name for k in path if isinstance(k, jax.tree_util.GetAttrKey)]
+        return names[-2:-1] == ["_impl"] and names[-1] in DATA_NON_VMAP
+
+    return jax.tree_util.tree_map_with_path(shared, tree)

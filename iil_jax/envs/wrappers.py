@@ -30,6 +30,7 @@ import jax.numpy as jnp
 from jax.sharding import Mesh, PartitionSpec
 
 from iil_jax.envs.config import InitialCondition
+from iil_jax.envs.mjx_data import shared_leaves
 from iil_jax.envs.window_insertion import State, WindowInsertionEnv
 from iil_jax.pytree import where_worlds
 from iil_jax.sharding import AXIS
@@ -260,8 +261,11 @@ class SeedFoldedEnv(_WrappedBatchEnv):
                 for x, b in zip(a, in_batched, strict=True)
             ]
             flat = [_fold_state(x, folded_t) if isinstance(x, State) else _fold_tree(x) for x in a]
-            out = _unfold_state(folded_fn(*flat), local_t, seeds)
-            return out, jax.tree.map(lambda _: True, out)
+            shared = shared_leaves(local_t)
+            out = _unfold_state(folded_fn(*flat), local_t, shared, seeds)
+            # Warp's shared buffers leave unbatched: vmap hands them out of its scope as they
+            # are, so a batched one would escape it as a tracer
+            return out, jax.tree.map(lambda s: not s, shared)
 
         return call(*args)
 
@@ -289,17 +293,23 @@ def _fold_state(state: State, folded: State) -> State:
     return jax.tree.unflatten(treedef, [fold(x, t) for x, t in zip(leaves, want, strict=True)])
 
 
-def _unfold_state(state: State, local: State, seeds: int) -> State:
+def _unfold_state(state: State, local: State, shared: Any, seeds: int) -> State:
     """The inverse of `_fold_state`: the folded batch's state as ``[S, ...]`` states in the
-    structure of `local` (one seed's shapes); a fixed-size leaf is given to every seed."""
+    structure of `local` (one seed's shapes); a fixed-size leaf is given to every seed. A leaf
+    of Warp's shared buffers (`shared`, per-step scratch) stays unbatched, in one seed's shape:
+    its first seed's part, or itself where the sizes agree."""
 
-    def unfold(y, t):
+    def unfold(y, t, s):
         if t.ndim >= 1 and y.shape == (seeds * t.shape[0], *t.shape[1:]):
-            return y.reshape((seeds, *t.shape))
+            y = y.reshape((seeds, *t.shape))
+            return y[0] if s else y
         if y.shape == t.shape:
-            return jnp.broadcast_to(y, (seeds, *t.shape))
+            return y if s else jnp.broadcast_to(y, (seeds, *t.shape))
         raise ValueError(f"cannot unfold a state leaf {y.shape} into one seed's {t.shape}")
 
     leaves, _ = jax.tree.flatten(state)
     want, treedef = jax.tree.flatten(local)
-    return jax.tree.unflatten(treedef, [unfold(y, t) for y, t in zip(leaves, want, strict=True)])
+    flags = jax.tree.leaves(shared)
+    return jax.tree.unflatten(
+        treedef, [unfold(y, t, s) for y, t, s in zip(leaves, want, flags, strict=True)]
+    )

@@ -27,6 +27,7 @@ import numpy as np
 
 from iil_jax import checkpoint, sharding
 from iil_jax import config as config_lib
+from iil_jax.envs.mjx_data import shared_leaves
 from iil_jax.envs.wrappers import resolve_batch_mode
 from iil_jax.outputs import RunLogger
 from iil_jax.training import evaluator, phases
@@ -160,7 +161,10 @@ def _layout(cfg: config_lib.Config, num_seeds: int) -> tuple[Any, Callable, Call
             "env.batch_mode=vmap (the default on a GPU)"
         )
     if num_seeds > 1:
-        specs = lambda state: jax.tree.map(lambda _: sharding.split(0), state)
+        # Warp's shared buffers carry no seed axis (`SeedFoldedEnv`): they are copied
+        specs = lambda state: jax.tree.map(
+            lambda s: sharding.REPLICATED if s else sharding.split(0), shared_leaves(state)
+        )
     else:
         specs = phases.state_specs
 
