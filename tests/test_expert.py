@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from iil_jax.data import replay
 from iil_jax.envs import BatchEnv, InitialCondition
 from iil_jax.installer import expert as E
 from iil_jax.installer import perception
@@ -247,6 +248,34 @@ def test_expert_rollout_on_a_kinematic_batch(installer):
     stats = jax.jit(lambda k: evaluate_expert(installer, fake, k))(jax.random.key(1))
     assert np.asarray(stats["success"]).all() and np.asarray(stats["finished"]).all()
     assert (np.asarray(stats["steps"]) < 40).all()
+
+
+def test_a_demo_rollout_stops_once_each_world_has_given_its_episodes(installer):
+    """Stage I's loop (`episodes` per world) records what the whole scan records up to the
+    step where the last world ends its last episode, zeros after, and the demo set dealt from
+    it is the scan's."""
+    fake = KinematicBatchEnv(installer.geom, 3, lateral=(0.002, -0.001), rot_deg=(1, 2, -3))
+    carry = init_carry(installer, fake, jax.random.key(0))
+    episodes = jnp.array([2, 1, 1])  # 4 demonstrations from 3 worlds, dealt round-robin
+    _, whole = jax.jit(lambda c: expert_rollout(installer, fake, c, 80))(carry)
+    _, cut = jax.jit(lambda c: expert_rollout(installer, fake, c, 80, episodes))(carry)
+    ended = np.cumsum(np.asarray(whole["terminated"] | whole["truncated"]), axis=0)
+    stop = int(np.argmax((ended >= np.asarray(episodes)).all(axis=1))) + 1
+    assert 0 < stop < 80
+    jax.tree.map(lambda c, w: np.testing.assert_array_equal(c[:stop], w[:stop]), cut, whole)
+    assert not any(np.asarray(c[stop:]).any() for c in jax.tree.leaves(cut))
+    keys = ("observations", "actions", "rewards", "terminated", "truncated", "next_observations")
+    demos = [
+        replay.from_episodes(
+            replay.transition(**{k: r[k] for k in keys}, intervened=jnp.zeros_like(r["done"])), 4
+        )[0]
+        for r in (whole, cut)
+    ]
+    size = int(demos[0].size)
+    assert 0 < size == int(demos[1].size) <= 3 * stop
+    same = lambda a, b: np.testing.assert_array_equal(a[:size], b[:size])
+    jax.tree.map(same, demos[0].data, demos[1].data)
+    jax.tree.map(np.testing.assert_array_equal, demos[0].final_obs, demos[1].final_obs)
 
 
 @pytest.mark.slow

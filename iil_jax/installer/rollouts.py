@@ -1,6 +1,7 @@
 """Batched rollouts of the scripted expert over a `BatchEnv`: one jitted program each.
 
-* `expert_rollout`: a `lax.scan` of T lockstep steps that records every transition (demos).
+* `expert_rollout`: a `lax.scan` of T lockstep steps that records every transition (demos),
+  or a loop that stops once each world has ended the episodes it is to give.
 * `evaluate_expert`: a `lax.while_loop` that runs until every world has finished its first
   episode (or the horizon), accumulating per-episode statistics (success, time to seat, peak
   force, recoveries); nothing per-step is stored, so 1,000 worlds fit easily.
@@ -109,14 +110,39 @@ def expert_step(
 
 
 def expert_rollout(
-    installer: Installer, batch_env: BatchEnv, carry: ExpertCarry, num_steps: int
+    installer: Installer,
+    batch_env: BatchEnv,
+    carry: ExpertCarry,
+    num_steps: int,
+    episodes: jax.Array | None = None,
 ) -> tuple[ExpertCarry, dict[str, Any]]:
-    """`num_steps` lockstep steps in one scan; records stacked to (num_steps, B, ...)."""
+    """`num_steps` lockstep steps in one scan; records stacked to (num_steps, B, ...).
 
-    def body(c, _):
+    With `episodes` (``int[B]``) the loop stops once every world ``w`` has ended
+    ``episodes[w]`` episodes (a demo set needs no step after that): the records of the steps
+    not taken are zeros, and the carry is that of the last step taken."""
+
+    def step(c):
         return expert_step(installer, batch_env, c)
 
-    return jax.lax.scan(body, carry, None, length=num_steps)
+    if episodes is None:
+        return jax.lax.scan(lambda c, _: step(c), carry, None, length=num_steps)
+    _, example = jax.eval_shape(step, carry)
+    records = jax.tree.map(lambda s: jnp.zeros((num_steps, *s.shape), s.dtype), example)
+    ended = jnp.zeros(batch_env.num_envs, jnp.int32)
+
+    def more(loop):
+        i, _, _, ended = loop
+        return (i < num_steps) & jnp.any(ended < episodes)
+
+    def body(loop):
+        i, c, records, ended = loop
+        c, rec = step(c)
+        records = jax.tree.map(lambda r, x: r.at[i].set(x), records, rec)
+        return i + 1, c, records, ended + (rec["terminated"] | rec["truncated"])
+
+    _, carry, records, _ = jax.lax.while_loop(more, body, (0, carry, records, ended))
+    return carry, records
 
 
 def evaluate_expert(

@@ -192,9 +192,13 @@ def empty_online(p: Protocol, obs: Any) -> replay.ReplayBuffer:
 
 
 def _demonstrations(p: Protocol, key: jax.Array) -> tuple[replay.ReplayBuffer, dict]:
-    """Stage I data: the demonstrator alone for `demo_steps` lockstep steps -> offline buffer."""
+    """Stage I data: the demonstrator alone in lockstep -> offline buffer. The demo worlds run
+    until each has ended the episodes it gives (`replay.from_episodes` deals them round-robin),
+    at most `demo_steps` steps."""
     carry = init_carry(p.demonstrator, p.demo_env, key)
-    _, rec = expert_rollout(p.demonstrator, p.demo_env, carry, p.demo_steps)
+    b, n = p.demo_env.num_envs, p.cfg.train.num_demos
+    episodes = -(-(n - jnp.arange(b)) // b)  # world w gives episodes w, w + b, ... < n
+    _, rec = expert_rollout(p.demonstrator, p.demo_env, carry, p.demo_steps, episodes)
     keys = ("observations", "actions", "rewards", "terminated", "truncated", "next_observations")
     trans = replay.transition(
         **{k: rec[k] for k in keys},
@@ -207,6 +211,8 @@ def _demonstrations(p: Protocol, key: jax.Array) -> tuple[replay.ReplayBuffer, d
         "train/demo_episodes_seated": jnp.sum(keep & (rec["success"] > 0)),
         "train/demo_episodes": jnp.sum(ended),
         "train/demo_transitions": offline.size,
+        # the lockstep steps the demo worlds ran: the last one ends the last episode kept
+        "train/demo_steps": jnp.max(jnp.where(keep.any(axis=1), jnp.arange(keep.shape[0]) + 1, 0)),
     }
     return offline, stats
 
