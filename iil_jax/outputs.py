@@ -7,6 +7,7 @@ Metric names are namespaced (`train/`, `eval/`, `critic/`, `actor/`, `installer/
 
 from __future__ import annotations
 
+import collections
 import csv
 import json
 import math
@@ -44,6 +45,8 @@ class RunLogger:
         self._tensorboard = tensorboard
         self._tb: dict[int, Any] = {}
         self._purge_step: int | None = None  # a resumed run overwrites events past its checkpoint
+        # (epoch, time) of the last progress lines: the time left is paced by recent epochs
+        self._epoch_marks: collections.deque[tuple[int, float]] = collections.deque(maxlen=11)
 
     def state_dict(self) -> dict[str, Any]:
         """What a checkpoint keeps of the logger: rows written so far and running totals."""
@@ -172,8 +175,11 @@ class RunLogger:
             vals = [r[key] for r in rows if not math.isnan(r[key])]
             return float(np.mean(vals)) if vals else math.nan  # nan: no episode ended yet
 
-        elapsed = self._elapsed()
-        eta = elapsed / max(epoch, 1) * (total - epoch)
+        # the recent epochs' pace (evaluations between them included), not the run's: Stage I
+        # and compilation inflated it (31 min shown for 78 epochs of 2.5 s on a GPU)
+        self._epoch_marks.append((epoch, time.perf_counter()))
+        (e0, t0), (e1, t1) = self._epoch_marks[0], self._epoch_marks[-1]
+        eta = (t1 - t0) / (e1 - e0) * (total - epoch) if e1 > e0 else math.nan
 
         def pct(key: str) -> str:
             v = mean(key) if all(key in r for r in rows) else math.nan
@@ -184,7 +190,8 @@ class RunLogger:
             f"train success {pct('train/success_rate')} (alone "
             f"{pct('train/autonomous_success_rate')})  "
             f"interventions {mean('installer/intervention_rate'):5.1%}  "
-            f"{mean('time/env_steps_per_s'):8,.0f} steps/s  ETA {eta / 60:5.1f} min"
+            f"{mean('time/env_steps_per_s'):8,.0f} steps/s  "
+            + ("ETA   n/a" if math.isnan(eta) else f"ETA {eta / 60:5.1f} min")
         )
 
     def close(self) -> None:

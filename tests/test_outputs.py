@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import math
 import struct
+import types
 
 import numpy as np
 import pytest
@@ -69,6 +70,24 @@ def _events(directory):
 
 def _scalars(events):
     return {(v.tag, e.step): v.simple_value for e in events for v in e.summary.value}
+
+
+def test_the_time_left_is_paced_by_recent_epochs_not_by_the_setup(tmp_path, monkeypatch, capsys):
+    """500 s of Stage I and compilation, then epochs of 2 s: 7 epochs left are 14 s, not the
+    19.6 min that the run's mean pace would say."""
+    now = [0.0]
+    logger = RunLogger(tmp_path)
+    monkeypatch.setattr("iil_jax.outputs.time", types.SimpleNamespace(perf_counter=lambda: now[0]))
+    keys = ("train/success_rate", "train/autonomous_success_rate", "installer/intervention_rate",
+            "time/env_steps_per_s")  # fmt: skip
+    row = dict.fromkeys(keys, 0.5)
+    for epoch, t in ((1, 500.0), (2, 502.0), (3, 504.0)):
+        now[0] = t
+        logger.progress("online", epoch, 10, 1000 * epoch, [row])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].endswith("ETA   n/a")  # one epoch: no pace yet
+    assert lines[1].endswith("ETA   0.3 min") and lines[2].endswith("ETA   0.2 min")
+    logger.close()
 
 
 @needs_tb
