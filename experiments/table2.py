@@ -12,9 +12,11 @@ demonstrations only), then writes `OUT/table2.md`, `OUT/table2.json` and `OUT/fi
 Each run is one `python -m iil_jax.train` process whose run directory lives under
 `OUT/runs/<method>/<setting>/<seeds>/`. Re-running the same command resumes: a finished run
 (`final_eval.json` present) is kept, an interrupted one continues from its last checkpoint
-(`--resume`), and the report covers whatever has finished. The seeds of a setting are one
-process (`--seeds`: the learners vmapped over seeds, their worlds folded into one physics batch);
-`--seeds-per-run K` splits them into processes of K seeds where one would not fit in memory.
+(`--resume`), and the report covers whatever has finished. A finished run's directory needs
+no checkpoints to count: copied without them to another machine, the table goes on there.
+The seeds of a setting are one process (`--seeds`: the learners vmapped over seeds, their
+worlds folded into one physics batch); `--seeds-per-run K` splits them into processes of K
+seeds where one would not fit in memory.
 
     python experiments/table2.py --out experiments/table2 --impl warp --env-steps 500000
     python experiments/table2.py --out experiments/table2 --report-only      # tables, figure
