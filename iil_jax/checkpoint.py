@@ -71,6 +71,10 @@ def _raw_leaf(x: Any) -> Any:
     if _is_key(x):
         return jax.random.key_data(x)
     if hasattr(x, "shape") and 0 in x.shape:  # Orbax refuses empty arrays: a 1-element stand-in
+        if isinstance(getattr(x, "sharding", None), jax.sharding.NamedSharding):
+            # on a mesh, copied to all its devices: a multi-host save takes only global arrays
+            where = jax.sharding.NamedSharding(x.sharding.mesh, sharding_lib.REPLICATED)
+            return jax.device_put(np.zeros((1,), x.dtype), where)
         return jnp.zeros((1,), x.dtype)
     return x
 
@@ -242,12 +246,10 @@ def _check_shapes(saved: Any, abstract: Any, what: str, where: Path, part: bool 
 
 
 def _all_finite(tree: Any) -> bool:
-    """Every float leaf of a restored tree is finite (a corrupt file restores as garbage)."""
-    return all(
-        np.isfinite(np.asarray(x)).all()
-        for x in jax.tree.leaves(tree)
-        if np.issubdtype(np.asarray(x).dtype, np.floating)
-    )
+    """Every float leaf of a restored tree is finite (a corrupt file restores as garbage).
+    Reduced where the leaves lie, so a state split over several hosts is checked too."""
+    floats = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+    return bool(jax.jit(lambda xs: jnp.all(jnp.array([jnp.isfinite(x).all() for x in xs])))(floats))
 
 
 def _restore_state(

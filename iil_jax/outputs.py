@@ -11,6 +11,7 @@ import collections
 import csv
 import json
 import math
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -26,27 +27,41 @@ def _scalar(v: Any) -> float | int | str:
 
 
 class RunLogger:
-    """Writes every logged row to `run_dir/metrics.jsonl`; `close()` adds the CSV and plots."""
+    """Writes every logged row to `run_dir/metrics.jsonl`; `close()` adds the CSV and plots.
+
+    In a multi-host run only process 0's logger writes (`primary`); the others keep the same
+    rows and totals in memory, so every process checkpoints the same logger state."""
 
     def __init__(
-        self, run_dir: Path, quiet: bool = False, resume: bool = False, tensorboard: bool = False
+        self,
+        run_dir: Path,
+        quiet: bool = False,
+        resume: bool = False,
+        tensorboard: bool = False,
+        primary: bool = True,
     ):
         self.run_dir = Path(run_dir)
+        self.primary = primary
         path = self.run_dir / "metrics.jsonl"
         self.rows: list[dict[str, Any]] = []
         if resume and path.is_file():
             self.rows = [json.loads(line) for line in path.read_text().splitlines() if line]
-        self._jsonl = path.open("a")
+        self._jsonl = self._open("a")
         self._start = time.perf_counter()
         self._elapsed_before = 0.0  # time of the run's earlier sessions (resume)
         self._takeover_s: dict[int, float] = {}  # per seed
-        self._quiet = quiet
+        self._quiet = quiet or not primary
         # TensorBoard (optional): one event-file writer per seed, under run_dir/tb/seed<n>/
-        self._tensorboard = tensorboard
+        self._tensorboard = tensorboard and primary
         self._tb: dict[int, Any] = {}
         self._purge_step: int | None = None  # a resumed run overwrites events past its checkpoint
         # (epoch, time) of the last progress lines: the time left is paced by recent epochs
         self._epoch_marks: collections.deque[tuple[int, float]] = collections.deque(maxlen=11)
+
+    def _open(self, mode: str):
+        """metrics.jsonl, or nowhere for a process that does not write the run's files."""
+        path = self.run_dir / "metrics.jsonl" if self.primary else Path(os.devnull)
+        return path.open(mode if self.primary else "w")
 
     def state_dict(self) -> dict[str, Any]:
         """What a checkpoint keeps of the logger: rows written so far and running totals."""
@@ -61,9 +76,9 @@ class RunLogger:
         the resumed run logs those epochs again."""
         self.rows = self.rows[: state["rows"]]
         self._jsonl.close()
-        with (self.run_dir / "metrics.jsonl").open("w") as f:
+        with self._open("w") as f:
             f.writelines(json.dumps(r) + "\n" for r in self.rows)
-        self._jsonl = (self.run_dir / "metrics.jsonl").open("a")
+        self._jsonl = self._open("a")
         self._elapsed_before = state["elapsed_s"]
         self._start = time.perf_counter()
         self._takeover_s = {int(k): v for k, v in state["takeover_s"].items()}
@@ -198,6 +213,8 @@ class RunLogger:
         self._jsonl.close()
         for writer in self._tb.values():
             writer.close()
+        if not self.primary:
+            return
         keys: list[str] = []
         for row in self.rows:
             keys += [k for k in row if k not in keys]

@@ -14,6 +14,10 @@ every phase is vmapped over a leading seed axis of the whole training state.
     python -m iil_jax.train --seeds 0,1,2,3,4              # five seeds in one program
     python -m iil_jax.train --resume runs/qc_fql-seed0-... # continue from the last checkpoint
     python -m iil_jax.train ... --walltime-min 50          # checkpoint and exit (a job limit)
+
+Several hosts: the same command on each, with ``--set mesh.devices=0`` and the environment of
+`iil_jax.sharding.initialize_distributed` (or inside a Slurm / Open MPI job of one task per host);
+the run directory must be on a file system every host sees.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ import jax
 import numpy as np
 import yaml
 
-from iil_jax import checkpoint, resources
+from iil_jax import checkpoint, resources, sharding
 from iil_jax import config as config_lib
 from iil_jax.outputs import RunLogger
 from iil_jax.training import loop
@@ -123,6 +127,12 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.walltime_min < 0:
         p.error(f"--walltime-min must be >= 0, got {args.walltime_min}")
+    try:
+        sharding.initialize_distributed()  # several hosts: before anything touches a device
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    primary = sharding.is_primary()
     if not args.no_compile_cache:
         # MJX programs take tens of seconds to compile on CPU; the persistent cache makes a
         # second run with the same shapes start in seconds
@@ -168,14 +178,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if not args.resume:
-        stamp = time.strftime("%Y%m%d-%H%M%S")
+        # every process of a multi-host run names the same directory: process 0's clock
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(sharding.agreed(int(time.time()))))
         tag = f"seed{seeds[0]}" if len(seeds) == 1 else f"seeds{seeds[0]}-{seeds[-1]}"
         run_dir = Path(cfg.train.run_dir) / f"{cfg.train.method}-{tag}-{stamp}"
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.yaml").write_text(
-            yaml.safe_dump(config_lib.to_dict(cfg), sort_keys=False)
-        )
-    logger = RunLogger(run_dir, resume=bool(args.resume), tensorboard=cfg.train.tensorboard)
+        if primary:
+            (run_dir / "config.yaml").write_text(
+                yaml.safe_dump(config_lib.to_dict(cfg), sort_keys=False)
+            )
+    logger = RunLogger(
+        run_dir, resume=bool(args.resume), tensorboard=cfg.train.tensorboard, primary=primary
+    )
     logger.console(
         f"run dir: {run_dir}  |  method {cfg.train.method}  |  seeds {list(seeds)}  |  "
         f"{cfg.env.num_envs} worlds on {jax.default_backend()}"
@@ -197,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
         logger.close()
     if finals is None:  # stopped at --walltime-min, checkpointed: resume needed
         return EXIT_RESUME
+    if not primary:
+        return 0
     summary = {"seeds": list(seeds), "per_seed": finals}
     if len(finals) > 1:
         rates = np.array([f["eval/success_rate"] for f in finals])

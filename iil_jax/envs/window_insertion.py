@@ -62,14 +62,17 @@ class WindowInsertionEnv:
         self.mj_model, self.info = scene.build(cfg.scene)
         # The OSC and observations always use the JAX implementation's smooth functions (exact,
         # fresh kinematics for either backend); `step_model` is what advances the physics.
-        self.smooth_model = mjx.put_model(self.mj_model, impl="jax")
-        self._template = mjx.make_data(self.smooth_model)
+        # this process's own device (MJX's default, jax.devices()[0], belongs to process 0 of a
+        # multi-host run); the batch is placed over the mesh later
+        device = jax.local_devices()[0]
+        self.smooth_model = mjx.put_model(self.mj_model, device=device, impl="jax")
+        self._template = mjx.make_data(self.smooth_model, device=device)
         # the controller's kinematics and dynamics, wherever they are recomputed from (qpos,
         # qvel), run on the arm alone (identical terms, about half the work; see build_arm)
         arm = scene.build_arm(cfg.scene)
         assert arm.nq == arm.nv == ACTION_DIM and list(self.info.arm_qpos_adr) == list(range(7))
-        self.arm_model = mjx.put_model(arm, impl="jax")
-        self._arm_template = mjx.make_data(self.arm_model)
+        self.arm_model = mjx.put_model(arm, device=device, impl="jax")
+        self._arm_template = mjx.make_data(self.arm_model, device=device)
         if cfg.impl == "jax":
             self.step_model = self.smooth_model
             self._step_template = self._template
@@ -78,11 +81,12 @@ class WindowInsertionEnv:
             # contact (measured), and costs nothing where it converges sooner
             warp_model = scene.build_spec(cfg.scene).compile()
             warp_model.opt.ls_iterations = max(cfg.scene.ls_iterations, 50)
-            self.step_model = mjx.put_model(warp_model, impl=cfg.impl)
+            self.step_model = mjx.put_model(warp_model, device=device, impl=cfg.impl)
             # Warp preallocates contacts for all worlds together and constraint rows per world
             per_world = cfg.warp_contacts_per_world
             self._step_template = mjx.make_data(
                 warp_model,
+                device=device,
                 impl=cfg.impl,
                 naconmax=cfg.num_envs * per_world,
                 njmax=4 * per_world + 6 * self.mj_model.neq,  # pyramid rows + the suction weld

@@ -211,9 +211,9 @@ def epoch_control_steps(cfg: config_lib.Config, epoch: int) -> int:
 
 
 def device_memory() -> dict[str, float]:
-    """Peak and current memory of the first accelerator (GiB); empty where the backend keeps no
-    statistics (CPU)."""
-    stats = jax.devices()[0].memory_stats() or {}
+    """Peak and current memory of this process's first accelerator (GiB); empty where the
+    backend keeps no statistics (CPU)."""
+    stats = jax.local_devices()[0].memory_stats() or {}
     gib = 1024.0**3
     out = {}
     if "peak_bytes_in_use" in stats:
@@ -256,13 +256,13 @@ class _Session:
         return [seed_slice(tree, i, len(self.seeds)) for i in range(len(self.seeds))]
 
     def steps_of(self, state: TrainState) -> list[int]:
-        return [int(np.asarray(x)) for x in self.per_seed(state.agent.step)]
+        return [int(x) for x in self.per_seed(sharding.fetch(state.agent.step))]
 
     def evaluate(self, state: TrainState, env_steps: int, tag: str) -> list[dict]:
         """Held-out evaluation of every seed, logged under `tag`; returns the rows."""
         t0 = time.perf_counter()
         key = jax.random.key(self.cfg.train.eval_seed)
-        out = jax.device_get(self.ph.evaluate(state.agent, key))
+        out = sharding.fetch(self.ph.evaluate(state.agent, key))
         rows = []
         for seed, part in zip(self.seeds, self.per_seed(out), strict=True):
             row = evaluator.eval_row(part, self.ph.protocol.full_depth, self.cfg.env.control_dt)
@@ -307,12 +307,12 @@ class _Session:
         tc = self.cfg.train
         t0 = time.perf_counter()
         state, stats = self.ph.init(seed_keys(self.seeds), recorded_demos(self.cfg))
-        for seed, row in zip(self.seeds, self.per_seed(jax.device_get(stats)), strict=True):
+        for seed, row in zip(self.seeds, self.per_seed(sharding.fetch(stats)), strict=True):
             self.logger.log(0, {**row, "time/demos_s": time.perf_counter() - t0}, "demos", seed)
         if tc.bc_steps:
             t0 = time.perf_counter()
             state, info = self.ph.update(state, tc.bc_steps, "bc")
-            info = self.per_seed(jax.device_get(info))
+            info = self.per_seed(sharding.fetch(info))
             for seed, row, steps in zip(self.seeds, info, self.steps_of(state), strict=True):
                 row = {**row, "time/bc_s": time.perf_counter() - t0}
                 row["train/gradient_steps"] = steps
@@ -343,7 +343,7 @@ class _Session:
             state, info = self.ph.update(state, tc.updates_per_epoch, mode)
         b = self.ph.protocol.num_envs
         env_steps += b * active
-        out, info = jax.device_get((out, info))
+        out, info = sharding.fetch((out, info))
         # the steps this epoch took, cut per seed: a sweep's records lead with the seed axis
         out = [jax.tree.map(lambda x, n=active: x[:n], part) for part in self.per_seed(out)]
         rate = b * active / (time.perf_counter() - t0)
@@ -396,8 +396,12 @@ def run(
         due = online_epoch > 0 and bool(tc.eval_every) and online_epoch % tc.eval_every == 0
         if due and epoch < total:
             run.evaluate(state, env_steps, "online")
+        # every process of a multi-host run stops after the same epoch: process 0's clock
         out_of_time = bool(tc.time_limit_min) and logger.elapsed_s > 60 * tc.time_limit_min
         out_of_walltime = bool(walltime_s) and time.perf_counter() - t_start > walltime_s
+        if tc.time_limit_min or walltime_s:
+            out_of_time, out_of_walltime = (bool(v) for v in sharding.agreed(
+                np.array([out_of_time, out_of_walltime])))  # fmt: skip
         every = bool(tc.checkpoint_every) and epoch % tc.checkpoint_every == 0
         if epoch == total or out_of_time or out_of_walltime or every:
             run.save(state, epoch, env_steps)
