@@ -93,7 +93,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--no-compile-cache",
         action="store_true",
-        help="do not keep compiled programs in ~/.cache/iil_jax (re-runs start faster)",
+        help="do not keep compiled programs in ~/.cache/iil_jax or $JAX_COMPILATION_CACHE_DIR "
+        "(re-runs start faster)",
     )
     return p
 
@@ -135,8 +136,9 @@ def main(argv: list[str] | None = None) -> int:
     primary = sharding.is_primary()
     if not args.no_compile_cache:
         # MJX programs take tens of seconds to compile on CPU; the persistent cache makes a
-        # second run with the same shapes start in seconds
-        jax.config.update("jax_compilation_cache_dir", str(Path.home() / ".cache/iil_jax/xla"))
+        # second run with the same shapes start in seconds (JAX_COMPILATION_CACHE_DIR moves it)
+        if not jax.config.jax_compilation_cache_dir:
+            jax.config.update("jax_compilation_cache_dir", str(Path.home() / ".cache/iil_jax/xla"))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
     try:
         if args.resume:

@@ -81,10 +81,14 @@ def compile_phases(cfg: config_lib.Config, num_seeds: int = 1) -> Phases:
         return evaluator.evaluate(p, agent, key, init)
 
     init = functools.partial(phases.init, p)
+    demonstrate = functools.partial(phases.demonstrations, p)
+    init_own = init  # each seed's own demonstrations
     if num_seeds > 1:
         # a recorded demo set is shared by the seeds; each seed's state holds it
         init_seeds = jax.vmap(init, in_axes=(0, None))
         init = lambda keys, demos=None: init_seeds(keys, demos)
+        init_own = jax.vmap(init_own)
+        demonstrate = jax.vmap(demonstrate)
         empty_online = jax.vmap(empty_online)
         collect = jax.vmap(collect, in_axes=(0, 0, 0, None, None, None))
         update = jax.vmap(update, in_axes=(0, None, None))
@@ -97,6 +101,21 @@ def compile_phases(cfg: config_lib.Config, num_seeds: int = 1) -> Phases:
     def init_placed(keys, demos=None):
         state, stats = init(keys, demos)
         return place(state, specs), stats
+
+    def init_own_placed(keys, demos):
+        state, stats = init_own(keys, demos)
+        return place(state, specs), stats
+
+    # Stage I's demonstrations are a program of their own: it depends on the env, the installer
+    # and the demo count, not on the method, so the persistent compilation cache serves it to
+    # every method of a sweep such as Table 2's (a recorded set skips it)
+    demonstrate_jit = jax.jit(demonstrate)
+    init_jit, init_own_jit = jax.jit(init_placed), jax.jit(init_own_placed)
+
+    def init_state(keys, demos=None):
+        if demos is None:
+            return init_own_jit(keys, demonstrate_jit(keys))
+        return init_jit(keys, demos)
 
     def collect_placed(agent, offline, carry, *args):
         (online, collector, epoch, key), records = collect(agent, offline, carry, *args)
@@ -129,7 +148,7 @@ def compile_phases(cfg: config_lib.Config, num_seeds: int = 1) -> Phases:
     return Phases(
         protocol=p,
         num_seeds=num_seeds,
-        init=jax.jit(init_placed),
+        init=init_state,
         collect=collect_state,
         update=update_state,
         evaluate=jax.jit(evaluate),

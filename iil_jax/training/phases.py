@@ -164,7 +164,7 @@ def init(
     offline buffer, an empty online buffer, the collector reset. Returns it with the demos'
     statistics (`train/demo_*`). `demos` (`load_demonstrations`) is a recorded set to use
     instead of recording the demonstrator's."""
-    key_init, key_demo, key_train = jax.random.split(key, 3)
+    key_init, key_demo, key_train = jax.random.split(key, 3)  # key_demo: as `demonstrations`
     key_share, key_agent = jax.random.split(key_init)
     b = p.num_envs
     # the installer watches from the start; it may take over only in Stage III epochs of
@@ -189,6 +189,12 @@ def empty_online(p: Protocol, obs: Any) -> replay.ReplayBuffer:
     no = jnp.zeros(b, bool)
     example = replay.transition(obs, jnp.zeros((b, ACTION_DIM)), jnp.zeros(b), no, no, no, obs)
     return replay.init(example, p.cfg.train.buffer_capacity)
+
+
+def demonstrations(p: Protocol, key: jax.Array) -> tuple[replay.ReplayBuffer, dict]:
+    """The offline buffer and statistics `init` records for the seed of root `key` when given
+    no set: the same draws, for a program of their own."""
+    return _demonstrations(p, jax.random.split(key, 3)[1])
 
 
 def _demonstrations(p: Protocol, key: jax.Array) -> tuple[replay.ReplayBuffer, dict]:

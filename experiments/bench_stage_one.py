@@ -1,0 +1,88 @@
+"""Stage I's time in a run that follows another method's, against a first run (compile cache).
+
+Stage I's demonstrations are a program of their own (`training.loop.compile_phases`): it
+depends on the env, the installer and the demo count, not on the method, so in a sweep of
+methods (Table 2) every run after the first finds it in the persistent compilation cache. This
+script measures that, each run a fresh ``python -m iil_jax.train`` process with Stage I and
+behaviour cloning only (no Stage II/III):
+
+    cold    `--second` alone, with an empty cache
+    warm    `--first`, then `--second`, sharing one empty cache
+
+and reports `time/demos_s` (Stage I's demonstrations and state, compilation included) and the
+process wall-clock of `--second` in both (default: the full method, then HIL-SERL, at the
+small CPU size of configs/default.yaml).
+
+    python experiments/bench_stage_one.py --out stage_one.json                 # CPU, small
+    python experiments/bench_stage_one.py --first configs/qc_fql.yaml --set env.impl=warp \\
+        --out stage_one_gpu.json                                      # GPU scale
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+STAGE_ONE_ONLY = ("train.online_steps=0", "train.warmup_steps=0", "train.bc_steps=10")
+# configs/default.yaml's size, for any method's config: what Stage I's program depends on
+CPU_SIZE = ("env.num_envs=4", "env.horizon=150", "train.num_demos=4", "train.eval_episodes=4",
+            "train.buffer_capacity=20000")  # fmt: skip
+
+
+def run(config: str, cache: Path, runs: Path, sets: list[str]) -> dict:
+    """One Stage-I-only training process; its Stage I time and wall-clock."""
+    out = runs / str(len(list(runs.iterdir())))
+    cmd = [sys.executable, "-m", "iil_jax.train", "--config", config, "--set",
+           *STAGE_ONE_ONLY, f"train.run_dir={out}", *sets]  # fmt: skip
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
+    t0 = time.perf_counter()
+    done = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if done.returncode:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{done.stdout[-2000:]}{done.stderr[-2000:]}")
+    (metrics,) = out.glob("*/metrics.jsonl")
+    rows = [json.loads(line) for line in metrics.read_text().splitlines() if line]
+    demos = next(r for r in rows if r["stage"] == "demos")
+    return {"config": config, "demos_s": demos["time/demos_s"], "wall_s": wall}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--first", default="configs/default.yaml", help="the first run's config")
+    p.add_argument("--second", default="configs/hil_serl.yaml", help="the second run's config")
+    p.add_argument("--set", nargs="*", default=list(CPU_SIZE), help="overrides of both runs "
+                   "(default: the small CPU size of configs/default.yaml)")  # fmt: skip
+    p.add_argument("--out", default="")
+    args = p.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for name in ("cold", "warm", "runs"):
+            (tmp / name).mkdir()
+        cold = run(args.second, tmp / "cold", tmp / "runs", args.set)
+        first = run(args.first, tmp / "warm", tmp / "runs", args.set)
+        warm = run(args.second, tmp / "warm", tmp / "runs", args.set)
+    import jax
+
+    result = {
+        "device": jax.devices()[0].device_kind,
+        "jax": jax.__version__,
+        "args": vars(args),
+        "cold": cold,
+        "first": first,
+        "warm": warm,
+        "demos_s_saved": cold["demos_s"] - warm["demos_s"],
+    }
+    print(json.dumps(result, indent=1))
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
