@@ -30,7 +30,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-STAGE_ONE_ONLY = ("train.online_steps=0", "train.warmup_steps=0", "train.bc_steps=10")
+# compile_workers=0: each program compiles (or loads from the cache) inside its phase
+STAGE_ONE_ONLY = ("train.online_steps=0", "train.warmup_steps=0", "train.bc_steps=10",
+                  "train.compile_workers=0")  # fmt: skip
 # configs/default.yaml's size, for any method's config: what Stage I's program depends on
 CPU_SIZE = ("env.num_envs=4", "env.horizon=150", "train.num_demos=4", "train.eval_episodes=4",
             "train.buffer_capacity=20000")  # fmt: skip

@@ -211,6 +211,9 @@ class TrainConfig:
     run_dir: str = "runs"  # outputs go to run_dir/<method>-seed<seed>-<time>
     tensorboard: bool = False  # also write TensorBoard event files to run_dir/tb/seed<n>/
     # (needs tensorboardX: the `tb` extra)
+    compile_workers: int = 8  # threads that compile the run's programs side by side before
+    # Stage I (XLA compiles one program on one core), at most one per core; 0: each program
+    # compiles at its first call
 
     def validate(self) -> None:
         if self.method not in METHODS:
@@ -232,6 +235,7 @@ class TrainConfig:
             "updates_per_epoch",
             "eval_every",
             "checkpoint_every",
+            "compile_workers",
         ):
             if getattr(self, key) < 0:
                 raise ValueError(f"{key} must be >= 0, got {getattr(self, key)!r}")

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
+import logging
 import math
+import re
 from pathlib import Path
 
 import jax
@@ -110,9 +113,64 @@ def test_a_seed_sweep_traces_every_phase_with_the_arguments_run_passes():
 
 
 def _rows(run_dir):
-    """Logged rows without wall-clock fields (which legitimately differ run to run)."""
+    """Logged rows without wall-clock fields (which legitimately differ run to run), nor the
+    rows that hold nothing else (each session's compilation times)."""
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    rows = [r for r in rows if r["stage"] != "compile"]
     return [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rows]
+
+
+@contextlib.contextmanager
+def compiled_programs():
+    """Collects the names of the jitted functions XLA compiles inside the block."""
+    names = []
+
+    class Names(logging.Handler):
+        def emit(self, record):
+            found = re.match(r"Compiling jit\((\w+)\)", record.getMessage())
+            if found:
+                names.append(found.group(1))
+
+    handler, log = Names(), logging.getLogger("jax._src.interpreters.pxla")
+    log.addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            yield names
+    finally:
+        log.removeHandler(handler)
+
+
+def _stand_in(abstract):
+    """Arrays of the shapes and dtypes of `abstract` (zeros; keys split from one)."""
+
+    def one(a):
+        if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
+            return jax.random.split(jax.random.key(0), a.shape) if a.shape else jax.random.key(0)
+        return jnp.zeros(a.shape, a.dtype)
+
+    return jax.tree.map(one, abstract)
+
+
+def test_programs_compiled_ahead_are_the_ones_the_run_calls():
+    """`train.compile_workers`: the run's programs, lowered and compiled side by side before
+    Stage I, are those its calls then find in jit's cache (shapes, static arguments and weak
+    types as the run passes them), so nothing compiles twice."""
+    cfg = config_lib.load_config(None, [*TINY, "train.warmup_updates=critic", "train.seed=7"])
+    ph = loop.compile_phases(cfg)
+    lowered = ph.lower(loop.seed_keys((7,)))
+    names = {"demos", "init", "update_bc", "collect", "update_online", "update_critic"}
+    assert set(lowered) == names | {"evaluate"}
+    updates = {k: lowered[k] for k in ("update_bc", "update_online", "update_critic")}
+    seconds = loop.precompile(updates, workers=2)
+    assert set(seconds) == set(updates) | {"wall"}
+    state = _stand_in(loop.abstract_state(cfg))
+    with compiled_programs() as compiled:
+        for n, mode in ((cfg.train.bc_steps, "bc"), (5, "online"), (5, "critic")):
+            jax.block_until_ready(ph.update(state, n, mode))
+    assert "update_placed" not in compiled, compiled
+    with compiled_programs() as compiled:  # the check sees a compilation where there is one
+        ph.update(state, 1, "bc")
+    assert "update_placed" in compiled
 
 
 def _assert_rows_equal(a, b, rtol=0.0, atol=0.0, learner_rtol=None):
@@ -211,8 +269,12 @@ def test_two_vmapped_seeds_equal_the_seeds_run_one_by_one(tmp_path):
     sweep = tmp_path / "sweep"
     sweep.mkdir()
     logger = RunLogger(sweep, quiet=True)
-    finals = loop.run(cfg, logger, seeds=(0, 1))
+    with compiled_programs() as compiled:
+        finals = loop.run(cfg, logger, seeds=(0, 1))
     logger.close()
+    # compiled ahead (`train.compile_workers`), each once: the run's calls found them all
+    phases = {"init_placed": 1, "collect_placed": 1, "update_placed": 2}  # bc, online
+    assert {k: compiled.count(k) for k in phases} == phases, compiled
     swept = _rows(sweep)
     by_seed = [[r for r in swept if r["seed"] == seed] for seed in (0, 1)]
     # the seeds really differ, so the equalities below cannot hold by mixing them up

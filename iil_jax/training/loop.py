@@ -16,8 +16,10 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +48,9 @@ class Phases:
     update: Callable[[TrainState, int, str], tuple[TrainState, dict]]  # (state, n, mode)
     evaluate: Callable[..., dict]  # (agent, key, init=None) -> per-episode outputs
     empty_online: Callable[[TrainState], Any]  # a fresh online buffer for the state's worlds
+    # (seed keys, demos=None, state=None) -> {name: jax.stages.Lowered}: the programs a run
+    # calls, lowered for its shapes (`precompile`)
+    lower: Callable[..., dict[str, jax.stages.Lowered]] | None = None
     mesh: Any = None  # the devices the worlds (one seed) or the seeds (a sweep) are split over
     state_specs: Callable[[TrainState], TrainState] | None = None  # where the state lives
 
@@ -80,14 +85,11 @@ def compile_phases(cfg: config_lib.Config, num_seeds: int = 1) -> Phases:
     def evaluate(agent, key, init=None):
         return evaluator.evaluate(p, agent, key, init)
 
-    init = functools.partial(phases.init, p)
+    init = init_own = functools.partial(phases.init, p)  # given demos: recorded, or its own
     demonstrate = functools.partial(phases.demonstrations, p)
-    init_own = init  # each seed's own demonstrations
     if num_seeds > 1:
         # a recorded demo set is shared by the seeds; each seed's state holds it
-        init_seeds = jax.vmap(init, in_axes=(0, None))
-        init = lambda keys, demos=None: init_seeds(keys, demos)
-        init_own = jax.vmap(init_own)
+        init, init_own = jax.vmap(init, in_axes=(0, None)), jax.vmap(init_own)
         demonstrate = jax.vmap(demonstrate)
         empty_online = jax.vmap(empty_online)
         collect = jax.vmap(collect, in_axes=(0, 0, 0, None, None, None))
@@ -98,24 +100,20 @@ def compile_phases(cfg: config_lib.Config, num_seeds: int = 1) -> Phases:
 
     # on a mesh every program leaves the state where `specs` puts it, so the next program
     # finds it there and the donated buffers are reused in place
-    def init_placed(keys, demos=None):
-        state, stats = init(keys, demos)
-        return place(state, specs), stats
-
-    def init_own_placed(keys, demos):
-        state, stats = init_own(keys, demos)
+    def init_placed(keys, demos, own):
+        state, stats = (init_own if own else init)(keys, demos)
         return place(state, specs), stats
 
     # Stage I's demonstrations are a program of their own: it depends on the env, the installer
     # and the demo count, not on the method, so the persistent compilation cache serves it to
     # every method of a sweep such as Table 2's (a recorded set skips it)
     demonstrate_jit = jax.jit(demonstrate)
-    init_jit, init_own_jit = jax.jit(init_placed), jax.jit(init_own_placed)
+    init_jit = jax.jit(init_placed, static_argnums=2)
 
     def init_state(keys, demos=None):
         if demos is None:
-            return init_own_jit(keys, demonstrate_jit(keys))
-        return init_jit(keys, demos)
+            return init_jit(keys, demonstrate_jit(keys), True)
+        return init_jit(keys, demos, False)
 
     def collect_placed(agent, offline, carry, *args):
         (online, collector, epoch, key), records = collect(agent, offline, carry, *args)
@@ -145,14 +143,18 @@ def compile_phases(cfg: config_lib.Config, num_seeds: int = 1) -> Phases:
         agent, info = update_jit(state, n, mode)
         return state.replace(agent=agent), info
 
+    evaluate_jit = jax.jit(evaluate)
+    jitted = _Jitted(demonstrate_jit, init_jit, collect_jit, update_jit, evaluate_jit)
+
     return Phases(
         protocol=p,
         num_seeds=num_seeds,
         init=init_state,
         collect=collect_state,
         update=update_state,
-        evaluate=jax.jit(evaluate),
+        evaluate=evaluate_jit,
         empty_online=jax.jit(empty_online_placed),
+        lower=functools.partial(_lower, cfg, mesh, specs, jitted),
         mesh=mesh,
         state_specs=specs,
     )
@@ -191,6 +193,94 @@ def _layout(cfg: config_lib.Config, num_seeds: int) -> tuple[Any, Callable, Call
         return sharding.constrain(mesh, tree, spec_of(tree))
 
     return mesh, specs, place
+
+
+@dataclasses.dataclass(frozen=True)
+class _Jitted:
+    """The jitted programs of `compile_phases`, for `_lower`."""
+
+    demonstrate: Any
+    init: Any  # (keys, demos, whether the seeds' own, as `demonstrate` recorded them)
+    collect: Any
+    update: Any
+    evaluate: Any
+
+
+def _lower(
+    cfg: config_lib.Config, mesh: Any, specs: Callable, jitted: _Jitted, keys: jax.Array,
+    demos: Any = None, state: TrainState | None = None,
+) -> dict[str, jax.stages.Lowered]:  # fmt: skip
+    """`Phases.lower`: the programs a run of `cfg` calls, lowered for its shapes (traced, not
+    compiled): Stage I's unless `state` (a resumed one) is given, then the epochs' and the
+    evaluation's. The run's calls later find them compiled: jit's caches key on shapes,
+    dtypes (weak types included) and static arguments, not values."""
+    out = {}
+    if state is None:
+        if demos is None:
+            traced = jitted.demonstrate.trace(keys)
+            out["demos"], own = traced.lower(), _abstract(traced.out_avals)
+            traced = jitted.init.trace(keys, own, True)
+        else:
+            traced = jitted.init.trace(keys, demos, False)
+        out["init"], state = traced.lower(), _abstract(traced.out_avals[0])
+        if mesh is not None:  # where `place` left it, as the next call finds it
+            state = jax.tree.map(
+                lambda a, s: jax.ShapeDtypeStruct(
+                    a.shape, a.dtype, weak_type=a.weak_type, sharding=s
+                ),
+                state,
+                sharding.named(mesh, specs(state)),
+            )
+        if cfg.train.bc_steps:
+            out["update_bc"] = jitted.update.lower(state, cfg.train.bc_steps, "bc")
+    warm, online = epochs_of(cfg)
+    if warm + online:
+        carry = (state.online, state.collector, state.epoch, state.key)
+        flags = jax.ShapeDtypeStruct((), bool), jax.ShapeDtypeStruct((), jnp.int32)
+        steps = cfg.train.steps_per_epoch
+        out["collect"] = jitted.collect.lower(state.agent, state.offline, carry, steps, *flags)
+    n = cfg.train.updates_per_epoch
+    if online:
+        out["update_online"] = jitted.update.lower(state, n, "online")
+    if warm and cfg.train.warmup_updates == "critic":
+        out["update_critic"] = jitted.update.lower(state, n, "critic")
+    out["evaluate"] = jitted.evaluate.lower(state.agent, jax.eval_shape(jax.random.key, 0))
+    # the physics programs first: they take longest to compile, so on few threads the
+    # learner's short ones fill in at the end
+    first = [k for k in ("demos", "collect", "evaluate", "init") if k in out]
+    return {k: out[k] for k in first + [k for k in out if k not in first]}
+
+
+def _abstract(avals: Any) -> Any:
+    """ShapeDtypeStructs of a traced program's outputs, weak types kept (an input's weak type
+    is part of the key jit's cache looks up)."""
+    return jax.tree.map(
+        lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type), avals
+    )
+
+
+def compile_threads(workers: int, programs: int) -> int:
+    """Threads `precompile` uses: more than the programs or the cores would only share them
+    (and hold more compilers' memory at once)."""
+    return max(1, min(workers, programs, os.cpu_count() or 1))
+
+
+def precompile(lowered: dict[str, jax.stages.Lowered], workers: int) -> dict[str, float]:
+    """Compiles `lowered` (`Phases.lower`) on up to `workers` threads at once, in its order;
+    returns the seconds each took and the ``"wall"`` clock of them all. XLA compiles one
+    program on one core and releases the GIL, so a run's half-dozen programs compile side by
+    side."""
+
+    def timed(item):
+        name, low = item
+        t0 = time.perf_counter()
+        low.compile()
+        return name, time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(max_workers=compile_threads(workers, len(lowered))) as pool:
+        seconds = dict(pool.map(timed, lowered.items()))
+    return {**seconds, "wall": time.perf_counter() - t0}
 
 
 # ---------------------------------------------------------------------------------- helpers
@@ -321,6 +411,25 @@ class _Session:
         )
         return state, meta["epoch"], meta["env_steps"]
 
+    def precompile(self, state: TrainState | None = None) -> None:
+        """Compiles the programs the run will call (Stage I's too, unless resuming from
+        `state`) on `train.compile_workers` threads, before any is called; logged at stage
+        "compile" (`time/lower_s`, `time/compile_s`, `time/compile_<program>_s`)."""
+        t0 = time.perf_counter()
+        lowered = self.ph.lower(seed_keys(self.seeds), recorded_demos(self.cfg), state)
+        t_lower = time.perf_counter() - t0
+        workers = compile_threads(self.cfg.train.compile_workers, len(lowered))
+        self.logger.console(
+            f"compiling {len(lowered)} programs on {workers} threads "
+            f"({', '.join(lowered)}; traced in {t_lower:.1f} s)"
+        )
+        seconds = precompile(lowered, workers)
+        row = {"time/lower_s": t_lower, "time/compile_s": seconds.pop("wall")}
+        row.update({f"time/compile_{name}_s": s for name, s in seconds.items()})
+        for seed in self.seeds:
+            self.logger.log(0, row, stage="compile", seed=seed)
+        self.logger.console(f"compiled in {row['time/compile_s']:.1f} s")
+
     def stage_one(self) -> TrainState:
         """Stage I: the demonstrations, then behaviour cloning; logged, evaluated, saved."""
         tc = self.cfg.train
@@ -405,7 +514,11 @@ def run(
     run = _Session(cfg, compile_phases(cfg, len(seeds)), seeds, logger, mngr)
     if resume:
         state, start, env_steps = run.resume()
+        if tc.compile_workers:
+            run.precompile(state)
     else:
+        if tc.compile_workers:
+            run.precompile()
         state, start, env_steps = run.stage_one(), 0, 0
     warm_epochs, online_epochs = epochs_of(cfg)
     total = warm_epochs + online_epochs
