@@ -24,6 +24,7 @@ process 0 writes the run's files (`is_primary`); Orbax writes each process's sha
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from typing import Any
 
@@ -134,6 +135,13 @@ def make_mesh(cfg: MeshConfig) -> Mesh | None:
 def split(axis: int = 0) -> PartitionSpec:
     """The spec of an array split over the mesh along `axis`."""
     return PartitionSpec(*([None] * axis), AXIS)
+
+
+def split_unless_empty(x: Any, axis: int = 0) -> PartitionSpec:
+    """`split(axis)` for an array with elements; `REPLICATED` for an empty one: a program
+    returns an empty array replicated whatever its constraint asked, and a later program that
+    was compiled for the asked layout would then compile again for the one it gets."""
+    return split(axis) if math.prod(x.shape) else REPLICATED
 
 
 def named(mesh: Mesh, specs: Any) -> Any:

@@ -13,6 +13,7 @@ import pytest
 from iil_jax import checkpoint, sharding, train
 from iil_jax import config as config_lib
 from iil_jax.training import loop
+from tests.test_train import compiled_programs
 
 TINY = [
     "train.num_demos=2",
@@ -62,15 +63,16 @@ def _protocol_run(devices: int) -> tuple[loop.Phases, object, dict]:
     """Stage I's data, a warm-up and an online epoch of 4 steps with the agent as created,
     then 5 BC steps and an online update."""
     ph = loop.compile_phases(_cfg(devices))
-    state, stats = ph.init(loop.seed_keys((0,)))
-    records = []
-    for share in (False, True):
-        state, rec = ph.collect(state, 4, jnp.asarray(share), jnp.asarray(4, jnp.int32))
-        records.append(rec)
-    state, bc = ph.update(state, 5, "bc")
-    state, online = ph.update(state, 1, "online")
+    with compiled_programs() as compiled:
+        state, stats = ph.init(loop.seed_keys((0,)))
+        records = []
+        for share in (False, True):
+            state, rec = ph.collect(state, 4, jnp.asarray(share), jnp.asarray(4, jnp.int32))
+            records.append(rec)
+        state, bc = ph.update(state, 5, "bc")
+        state, online = ph.update(state, 1, "online")
     outputs = {"demos": stats, "records": records, "bc": bc, "online": online}
-    return ph, state, jax.device_get(outputs)
+    return ph, state, jax.device_get(outputs), compiled
 
 
 def _worst(ref, out) -> tuple[float, str]:
@@ -100,7 +102,7 @@ def _spec(x) -> jax.sharding.PartitionSpec:
 @pytest.mark.slow  # the fixture compiles the protocol three times (~6 min each on 2 cores)
 @pytest.mark.parametrize("devices", (2, 4))
 def test_each_part_of_the_state_lives_where_the_mesh_puts_it(runs, devices):
-    ph, state, _ = runs[devices]
+    ph, state, _, _ = runs[devices]
     assert ph.mesh.size == devices
     world, column = sharding.split(0), sharding.split(1)
     for leaf in jax.tree.leaves(state.collector):
@@ -133,8 +135,18 @@ def test_one_two_and_four_devices_run_the_same_protocol(runs, devices):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("devices", COUNTS)
+def test_each_program_compiles_once_whatever_the_layout_it_is_given(runs, devices):
+    """The second collection epoch finds the program the first compiled: every program leaves
+    the state where the specs put it, empty fields included (replicated: a program returns an
+    empty array so whatever it was asked, and on a mesh the first epoch compiled again)."""
+    compiled = runs[devices][3]
+    assert compiled.count("init_placed") == compiled.count("collect_placed") == 1, compiled
+
+
+@pytest.mark.slow
 def test_a_checkpoint_written_on_four_devices_resumes_on_two(runs, tmp_path):
-    _, state4, _ = runs[4]
+    _, state4, _, _ = runs[4]
     ph2 = runs[2][0]
     mngr = checkpoint.manager(tmp_path / checkpoint.CHECKPOINT_DIR)
     checkpoint.save(mngr, 2, state4, {"seeds": [0]})

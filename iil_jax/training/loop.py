@@ -184,7 +184,9 @@ def _layout(cfg: config_lib.Config, num_seeds: int) -> tuple[Any, Callable, Call
     if num_seeds > 1:
         # Warp's shared buffers carry no seed axis (`SeedFoldedEnv`): they are copied
         specs = lambda state: jax.tree.map(
-            lambda s: sharding.REPLICATED if s else sharding.split(0), shared_leaves(state)
+            lambda x, s: sharding.REPLICATED if s else sharding.split_unless_empty(x),
+            state,
+            shared_leaves(state),
         )
     else:
         specs = phases.state_specs

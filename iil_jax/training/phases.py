@@ -262,7 +262,7 @@ def state_specs(state: TrainState) -> TrainState:
         agent=copied(state.agent),
         offline=copied(state.offline),
         online=None if state.online is None else replay.buffer_specs(state.online),
-        collector=jax.tree.map(lambda _: sharding.split(0), state.collector),
+        collector=jax.tree.map(sharding.split_unless_empty, state.collector),
         epoch=sharding.REPLICATED,
         key=sharding.REPLICATED,
     )
