@@ -24,6 +24,7 @@ TINY = [
     "agent.actor_hidden_dims=[32,32]",
     "agent.critic_hidden_dims=[32,32]",
     "agent.batch_size=16",
+    "train.steps_per_epoch=4",  # the epochs `_protocol_run` calls
 ]
 COUNTS = (1, 2, 4)
 # conftest.py gives the process 4 CPU devices unless XLA_FLAGS already names a device count
@@ -63,6 +64,9 @@ def _protocol_run(devices: int) -> tuple[loop.Phases, object, dict]:
     """Stage I's data, a warm-up and an online epoch of 4 steps with the agent as created,
     then 5 BC steps and an online update."""
     ph = loop.compile_phases(_cfg(devices))
+    # compiled ahead for the layouts the specs give, as a run does (`train.compile_workers`)
+    lowered = ph.lower(loop.seed_keys((0,)))
+    loop.precompile({k: lowered[k] for k in ("demos", "init", "collect")}, workers=2)
     with compiled_programs() as compiled:
         state, stats = ph.init(loop.seed_keys((0,)))
         records = []
@@ -136,12 +140,13 @@ def test_one_two_and_four_devices_run_the_same_protocol(runs, devices):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("devices", COUNTS)
-def test_each_program_compiles_once_whatever_the_layout_it_is_given(runs, devices):
-    """The second collection epoch finds the program the first compiled: every program leaves
-    the state where the specs put it, empty fields included (replicated: a program returns an
-    empty array so whatever it was asked, and on a mesh the first epoch compiled again)."""
+def test_programs_compiled_ahead_take_the_state_as_it_lies(runs, devices):
+    """Stage I and the collection epochs, compiled ahead for the layouts the specs give, are
+    the programs the calls run: every program leaves the state where the specs put it, empty
+    fields included (replicated: a program returns an empty array so whatever it was asked;
+    when the specs split them, the first epoch on a mesh compiled again)."""
     compiled = runs[devices][3]
-    assert compiled.count("init_placed") == compiled.count("collect_placed") == 1, compiled
+    assert "init_placed" not in compiled and "collect_placed" not in compiled, compiled
 
 
 @pytest.mark.slow
