@@ -182,3 +182,25 @@ def test_folded_seeds_under_warp_step_as_each_seed_alone():
     near zero in free motion) 3.7e-4."""
     pytest.importorskip("warp")
     _assert_folded_equal(*_folded_rollout("warp", "vmap"), atol=1e-3)
+
+
+@pytest.mark.parametrize("worlds", ("batch_env", "eval_env", "demo_env"))
+def test_a_sweeps_envs_fold_at_every_size_the_protocol_steps(worlds):
+    """A sweep's held-out and demo batches are smaller than its training batch: each seed's
+    Warp contact buffer must be sized for its own worlds, or the fold cannot lay the seeds'
+    buffers end to end (a GPU sweep failed so at its first evaluation and in BC's Stage I)."""
+    pytest.importorskip("warp")  # traced on CPU, never stepped
+    from iil_jax import config as config_lib
+    from iil_jax.training import phases
+
+    cfg = config_lib.load_config(
+        None,
+        ["env.impl=warp", "env.batch_mode=vmap", "env.num_envs=4", "train.eval_episodes=2",
+         "train.num_demos=3"],
+    )  # fmt: skip
+    env = getattr(phases.protocol(cfg, split_worlds=False, num_seeds=2), worlds)
+    keys = jax.random.split(jax.random.key(0), 2)
+    state = jax.eval_shape(jax.vmap(env.reset), keys)
+    assert state.data.qpos.shape[:2] == (2, env.num_envs)
+    per_world = cfg.env.warp_contacts_per_world
+    assert state.data._impl.contact__dist.shape == (env.num_envs * per_world,)

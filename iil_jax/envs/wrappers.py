@@ -63,10 +63,12 @@ class BatchEnv:
         self.spare_renders = max(1, -(-self.num_envs // 16))
 
     @classmethod
-    def sized(cls, env: WindowInsertionEnv, num_envs: int) -> BatchEnv:
+    def sized(cls, env: WindowInsertionEnv, num_envs: int, exact: bool = False) -> BatchEnv:
         """`num_envs` worlds of `env`; under Warp over a copy of `env` whose contact buffer
-        holds them all (use `.env` of the result to step it)."""
-        if env.cfg.impl == "warp" and num_envs > env.cfg.num_envs:
+        holds them all (`exact`: holds them and no more), use `.env` of the result to step it."""
+        if env.cfg.impl == "warp" and (
+            num_envs > env.cfg.num_envs or (exact and num_envs != env.cfg.num_envs)
+        ):
             env = WindowInsertionEnv(dataclasses.replace(env.cfg, num_envs=num_envs))
         return cls(env, num_envs)
 
@@ -227,6 +229,12 @@ class SeedFoldedEnv(_WrappedBatchEnv):
             raise ValueError(
                 f"folded batch of {folded.num_envs} worlds for {num_seeds} seeds of "
                 f"{local.num_envs}: need {local.num_envs * num_seeds}"
+            )
+        if local.env.cfg.impl == "warp" and local.env.cfg.num_envs != local.num_envs:
+            # the seeds' contact buffers are laid end to end as the folded batch's
+            raise ValueError(
+                f"a seed's {local.num_envs} worlds over a Warp contact buffer for "
+                f"{local.env.cfg.num_envs}: build it with BatchEnv.sized(env, n, exact=True)"
             )
         self.local, self.folded, self.num_seeds = local, folded, num_seeds
         self.env = local.env

@@ -144,8 +144,10 @@ def _folded_envs(
     """`num_envs` worlds per seed, the seeds' worlds stepped as one batch; on a mesh (whose size
     divides the seeds) each device steps the worlds of its seeds."""
     total = num_envs * num_seeds
-    folded = BatchEnv.sized(env, total) if mesh is None else _split_envs(env, total, mesh)
-    return SeedFoldedEnv(BatchEnv.sized(env, num_envs), folded, num_seeds)
+    # under Warp each seed's contact buffer and the folded batch's hold exactly their worlds
+    exact = functools.partial(BatchEnv.sized, env, exact=True)
+    folded = exact(total) if mesh is None else _split_envs(env, total, mesh)
+    return SeedFoldedEnv(exact(num_envs), folded, num_seeds)
 
 
 def _split_envs(env: WindowInsertionEnv, num_envs: int, mesh: Any) -> ShardedBatchEnv:
