@@ -16,9 +16,12 @@ Each run is one `python -m iil_jax.train` process whose run directory lives unde
 no checkpoints to count: copied without them to another machine, the table goes on there.
 The seeds of a setting are one process (`--seeds`: the learners vmapped over seeds, their
 worlds folded into one physics batch); `--seeds-per-run K` splits them into processes of K
-seeds where one would not fit in memory.
+seeds where one would not fit in memory. `--jobs N` trains N runs at once: on a GPU host they
+overlap one run's compilation (CPU) with another's training (GPU); a run that fails does not
+stop the others.
 
     python experiments/table2.py --out experiments/table2 --impl warp --env-steps 500000
+    python experiments/table2.py --out experiments/table2 --impl warp --settings utd200 --jobs 5
     python experiments/table2.py --out experiments/table2 --report-only      # tables, figure
     python experiments/table2.py --out t2_try --methods bc,qc_fql --seeds 0,1 \\
         --set env.num_envs=4 qc_fql:agent.batch_size=32 ...                   # a small try
@@ -29,9 +32,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -127,25 +132,43 @@ def command(run: dict, root: Path, args) -> list[str]:
 
 
 def train_all(runs: list[dict], out: Path, args) -> None:
-    """Runs what is missing, in order; an interrupted run resumes from its last checkpoint."""
+    """Runs what is missing, `args.jobs` processes at a time, in order; an interrupted run
+    resumes from its last checkpoint. A run that fails does not stop the others; the table
+    exits with an error naming them once every run has been tried."""
     todo = [r for r in runs if status(out / "runs" / r["key"])[0] != "done"]
     done = len(runs) - len(todo)
     print(f"table2: {done} of {len(runs)} runs done, {len(todo)} to go", flush=True)
-    for i, run in enumerate(todo[: args.max_runs or None]):
-        root = out / "runs" / run["key"]
-        state, run_dir = status(root)
-        if state == "partial":
-            cmd = [sys.executable, "-m", "iil_jax.train", "--resume", str(run_dir)]
-        else:
-            shutil.rmtree(root, ignore_errors=True)  # a start that never checkpointed
-            root.mkdir(parents=True)
-            cmd = command(run, root, args)
-        print(f"[{i + 1}/{len(todo)}] {run['key']} ({state}): {' '.join(cmd[1:])}", flush=True)
-        log = root / "train.log"
-        with log.open("a") as f:
-            rc = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
-        if rc != 0:
-            raise SystemExit(f"table2: {run['key']} exited with status {rc}; see {log}")
+    env = dict(os.environ)
+    if args.jobs > 1:  # runs sharing one GPU: each takes memory as it needs it, not 75% at once
+        env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    waiting = list(enumerate(todo[: args.max_runs or None]))
+    running: list[tuple[dict, Path, subprocess.Popen]] = []
+    failed = []
+    while waiting or running:
+        while waiting and len(running) < args.jobs:
+            i, run = waiting.pop(0)
+            root = out / "runs" / run["key"]
+            state, run_dir = status(root)
+            if state == "partial":
+                cmd = [sys.executable, "-m", "iil_jax.train", "--resume", str(run_dir)]
+            else:
+                shutil.rmtree(root, ignore_errors=True)  # a start that never checkpointed
+                root.mkdir(parents=True)
+                cmd = command(run, root, args)
+            print(f"[{i + 1}/{len(todo)}] {run['key']} ({state}): {' '.join(cmd[1:])}", flush=True)
+            log = (root / "train.log").open("a")
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
+            log.close()  # the child holds its own descriptor
+            running.append((run, root, proc))
+        time.sleep(0.2 if args.jobs == 1 else 5.0)
+        for item in [r for r in running if r[2].poll() is not None]:
+            running.remove(item)
+            run, root, proc = item
+            print(f"table2: {run['key']} exited with status {proc.returncode}", flush=True)
+            if proc.returncode != 0:
+                failed.append(f"{run['key']} (status {proc.returncode}; see {root / 'train.log'})")
+    if failed:
+        raise SystemExit("table2: failed: " + ", ".join(failed))
 
 
 # ---------------------------------------------------------------------------------- report
@@ -327,6 +350,10 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         "for one method's runs (the sweep's own keys are set after these)"
     )  # fmt: skip
     p.add_argument("--settings", default="", help="only these settings of the sweep (names)")
+    p.add_argument(
+        "--jobs", type=int, default=1, help="runs trained at once, sharing the machine (on a GPU "
+        "each allocates as it needs: XLA_PYTHON_CLIENT_PREALLOCATE=false unless set)"
+    )  # fmt: skip
     p.add_argument("--max-runs", type=int, default=0, help="train at most this many, then report")
     p.add_argument("--report-only", action="store_true", help="train nothing")
     args = p.parse_args(argv)
@@ -346,6 +373,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
         p.error(f"--settings: unknown {', '.join(sorted(unknown))}; known: {', '.join(names)}")
     if args.seeds_per_run < 0:
         p.error(f"--seeds-per-run must be >= 0, got {args.seeds_per_run}")
+    if args.jobs < 1:
+        p.error(f"--jobs must be >= 1, got {args.jobs}")
     if args.env_steps < 1:
         p.error(f"--env-steps must be >= 1, got {args.env_steps}")
     return args

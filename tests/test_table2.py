@@ -71,10 +71,24 @@ def test_bad_arguments_are_refused_naming_the_flag(capsys):
         (["--seeds", "0,0"], "--seeds"),
         (["--settings", "utd9"], "--settings"),
         (["--env-steps", "0"], "--env-steps"),
+        (["--jobs", "0"], "--jobs"),
     ):
         with pytest.raises(SystemExit):
             table2.parse(["--out", "x", *argv])
         assert flag in capsys.readouterr().err
+
+
+def test_runs_side_by_side_that_fail_are_all_tried_and_named(tmp_path, capsys):
+    # a key no config has: each process refuses it before compiling, so this takes seconds
+    argv = ["--out", str(tmp_path), "--methods", "bc,qc_fql", "--seeds", "0", "--settings",
+            "utd200", "--jobs", "2", "--set", "train.no_such_key=1"]  # fmt: skip
+    with pytest.raises(SystemExit, match="failed") as err:
+        table2.main(argv)
+    assert "bc/demos/seed0" in str(err.value) and "qc_fql/utd200/seed0" in str(err.value)
+    for key in ("bc/demos/seed0", "qc_fql/utd200/seed0"):
+        assert "no_such_key" in (tmp_path / "runs" / key / "train.log").read_text()
+    started = [line for line in capsys.readouterr().out.splitlines() if line.startswith("[")]
+    assert len(started) == 2
 
 
 @pytest.mark.slow  # three tiny training processes (18 min on 2 shared CPU cores, compilation)
