@@ -11,7 +11,12 @@ times ``--repeats`` more (``block_until_ready``) and reports
     efficiency  = throughput(N) / (N x throughput(1))   (weak scaling; 1.0 is perfect)
 
 measured in one process, so every count runs on the same machine. One device is the
-unsharded trainer itself (``mesh.devices=1`` builds no mesh).
+unsharded trainer itself (``mesh.devices=1`` builds no mesh). ``--mesh-on-one`` also times one
+device through the sharded programs (``mesh.force=true``: a mesh of one device) and reports
+
+    sharded-path ratio = epoch time on a 1-device mesh / epoch time unsharded
+
+what the sharding costs where there is nothing to split (issue 21's aim: within 5%).
 
 With ``--seeds 1,5`` each device count also runs a sweep of that many seeds (one program: the
 learners vmapped over seeds, their worlds folded into one physics batch) and reports
@@ -25,6 +30,7 @@ Usage::
 
     python experiments/bench_scale.py --devices 1,2,4,8 --impl warp --out scale.json
     python experiments/bench_scale.py --devices 1 --seeds 1,5 --impl warp --out seeds.json
+    python experiments/bench_scale.py --devices 1 --mesh-on-one --impl warp --out mesh1.json
     # CPU, to try it: XLA_FLAGS=--xla_force_host_platform_device_count=4 \\
     #   python experiments/bench_scale.py --devices 1,2,4 --worlds-per-device 2 --steps 4 \\
     #   --updates 4 --batch-per-device 16 --hidden 32 --horizon-steps 40
@@ -58,6 +64,9 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--hidden", type=int, default=0, help="network width (0: the config's)")
     parser.add_argument("--horizon-steps", type=int, default=0, help="env.horizon (0: config)")
     parser.add_argument("--set", nargs="*", default=[], help="further KEY=VALUE overrides")
+    parser.add_argument(
+        "--mesh-on-one", action="store_true", help="also one device through the sharded path"
+    )
     parser.add_argument("--out", default=None, help="write results as JSON here")
     return parser.parse_args()
 
@@ -71,8 +80,9 @@ def _timed(fn, repeats: int) -> list[float]:
     return times
 
 
-def measure(args: argparse.Namespace, devices: int, seeds: int = 1) -> dict:
-    """One (devices, seeds) point: worlds and batch per seed grow with the device count."""
+def measure(args: argparse.Namespace, devices: int, seeds: int = 1, mesh: bool = False) -> dict:
+    """One (devices, seeds) point: worlds and batch per seed grow with the device count
+    (`mesh`: one device on a mesh of its own, the sharded programs)."""
     worlds = args.worlds_per_device * devices
     batch = args.batch_per_device * devices
     overrides = [
@@ -80,6 +90,7 @@ def measure(args: argparse.Namespace, devices: int, seeds: int = 1) -> dict:
         f"env.num_envs={worlds}",
         f"agent.batch_size={batch}",
         f"mesh.devices={devices}",
+        f"mesh.force={str(mesh).lower()}",
         f"train.steps_per_epoch={args.steps}",
         f"train.num_demos={min(worlds, 20)}",
         *args.set,
@@ -110,6 +121,7 @@ def measure(args: argparse.Namespace, devices: int, seeds: int = 1) -> dict:
     update_s = statistics.median(_timed(update, args.repeats))
     return {
         "devices": devices,
+        "mesh": ph.mesh is not None,
         "seeds": seeds,
         "worlds": worlds,
         "batch": batch,
@@ -126,22 +138,27 @@ def main() -> None:
     counts = [int(c) for c in args.devices.split(",")]
     sweeps = [int(c) for c in args.seeds.split(",")]
     rows = [measure(args, n, s) for n in counts for s in sweeps]
-    base = next((r for r in rows if r["devices"] == 1 and r["seeds"] == 1), None)
+    if args.mesh_on_one and 1 in counts:
+        rows += [measure(args, 1, s, mesh=True) for s in sweeps]
+    find = lambda n, mesh, seeds: next(
+        (o for o in rows if (o["devices"], o["mesh"], o["seeds"]) == (n, mesh, seeds)), None
+    )
+    base = find(1, False, 1)
     epoch = lambda r: r["collect_s"] + r["update_s"]
     for r in rows:
-        n, alone = (
-            r["devices"],
-            next((o for o in rows if o["devices"] == r["devices"] and o["seeds"] == 1), None),
-        )
+        n, alone = r["devices"], find(r["devices"], r["mesh"], 1)
         note = ""
-        if base is not None and r["seeds"] == 1:
+        if n == 1 and r["mesh"]:
+            r["sharded_path_ratio"] = epoch(r) / epoch(find(1, False, r["seeds"]))
+            note = f", on a 1-device mesh: epoch time {r['sharded_path_ratio']:.3f}x unsharded"
+        elif base is not None and r["seeds"] == 1:
             r["env_efficiency"] = r["env_steps_per_s"] / (n * base["env_steps_per_s"])
             # an update of N devices takes N times the samples: samples/s over N x one's
             r["update_efficiency"] = r["updates_per_s"] / base["updates_per_s"]
             note = (
                 f", efficiency env {r['env_efficiency']:.2f}, updates {r['update_efficiency']:.2f}"
             )
-        if alone is not None and r["seeds"] > 1:
+        if alone is not None and r["seeds"] > 1 and not r["mesh"]:
             r["epoch_time_ratio"] = epoch(r) / epoch(alone)
             note = f", epoch time {r['epoch_time_ratio']:.2f}x one seed's"
         print(

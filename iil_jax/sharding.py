@@ -41,6 +41,7 @@ class MeshConfig:
     """Where a run's arrays live. The defaults run on one device, as before sharding existed."""
 
     devices: int = 1  # devices to shard over: 1 (none), N, or 0 (every device there is)
+    force: bool = False  # a mesh on one device too: the sharded programs, to measure their cost
 
     def validate(self) -> None:
         if self.devices < 0:
@@ -125,9 +126,10 @@ def device_count(cfg: MeshConfig) -> int:
 
 
 def make_mesh(cfg: MeshConfig) -> Mesh | None:
-    """The 1-D mesh over the first `device_count(cfg)` devices, or None for one device."""
+    """The 1-D mesh over the first `device_count(cfg)` devices, or None for one device
+    (unless `cfg.force`)."""
     n = device_count(cfg)
-    if n == 1:
+    if n == 1 and not cfg.force:
         return None
     return Mesh(np.asarray(jax.devices()[:n]), (AXIS,))
 

@@ -60,10 +60,10 @@ def test_a_resume_may_move_a_run_to_other_devices_and_nothing_else(tmp_path, cap
     assert "every --set but mesh.*" in capsys.readouterr().err
 
 
-def _protocol_run(devices: int) -> tuple[loop.Phases, object, dict]:
+def _protocol_run(devices: int, *extra: str) -> tuple[loop.Phases, object, dict]:
     """Stage I's data, a warm-up and an online epoch of 4 steps with the agent as created,
     then 5 BC steps and an online update."""
-    ph = loop.compile_phases(_cfg(devices))
+    ph = loop.compile_phases(_cfg(devices, *extra))
     # compiled ahead for the layouts the specs give, as a run does (`train.compile_workers`)
     lowered = ph.lower(loop.seed_keys((0,)))
     loop.precompile({k: lowered[k] for k in ("demos", "init", "collect")}, workers=2)
@@ -96,6 +96,24 @@ def _worst(ref, out) -> tuple[float, str]:
 @pytest.fixture(scope="module")
 def runs():
     return {n: _protocol_run(n) for n in COUNTS}
+
+
+@pytest.mark.slow  # one more compilation of the protocol (~6 min on 2 cores)
+def test_a_mesh_of_one_device_runs_the_sharded_programs_to_the_same_result(runs):
+    """`mesh.force` puts one device's run through the sharded programs (what bench_scale.py
+    --mesh-on-one times against the unsharded ones): the state is laid out on the mesh, and
+    the protocol's outputs are those of the unsharded run."""
+    ph, state, out, _ = _protocol_run(1, "mesh.force=true")
+    assert ph.mesh is not None and ph.mesh.size == 1
+    leaf = next(x for x in jax.tree.leaves(state.collector) if x.size)
+    assert isinstance(leaf.sharding, jax.sharding.NamedSharding) and _spec(leaf) == sharding.split(
+        0
+    )
+    ref = runs[1][2]
+    assert ref["demos"] == out["demos"]
+    for part in ("records", "bc", "online"):
+        diff, where = _worst(ref[part], out[part])
+        assert diff <= 1e-5, f"{part}{where} differs by {diff:.3g} on a 1-device mesh"
 
 
 def _spec(x) -> jax.sharding.PartitionSpec:
