@@ -17,27 +17,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+import _train_process
 
 
 def run(config: str, workers: int, runs: Path, sets: list[str]) -> dict:
     """One training process with `workers` compile threads: its wall-clock and time rows."""
-    out = runs / str(len(list(runs.iterdir())))
-    cmd = [sys.executable, "-m", "iil_jax.train", "--config", config, "--no-compile-cache",
-           "--set", f"train.compile_workers={workers}", f"train.run_dir={out}", *sets]  # fmt: skip
-    t0 = time.perf_counter()
-    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if done.returncode:
-        raise SystemExit(f"{' '.join(cmd)} failed:\n{done.stdout[-2000:]}{done.stderr[-2000:]}")
-    (metrics,) = out.glob("*/metrics.jsonl")
-    rows = [json.loads(line) for line in metrics.read_text().splitlines() if line]
+    args = ["--config", config, "--no-compile-cache", "--set",
+            f"train.compile_workers={workers}", *sets]  # fmt: skip
+    rows, wall = _train_process.train(args, runs)
     times = {}  # the first seed's
     for row in rows:
         if row["stage"] in ("compile", "demos", "bc", "after_bc", "final") and not times.get(
@@ -66,8 +56,6 @@ def main() -> None:
                 row = {"repeat": repeat, **run(args.config, w, Path(tmp), args.set)}
                 print(json.dumps(row), flush=True)
                 results.append(row)
-    import jax
-
     first = [r for r in results if r["workers"] == workers[0]]
     base = sum(r["wall_s"] for r in first) / len(first)
     summary = {}
@@ -77,13 +65,7 @@ def main() -> None:
         setup = sum(r["setup_s"] for r in mine) / len(mine)
         summary[str(w)] = {"wall_s": round(wall, 2), "setup_s": round(setup, 2),
                            "ratio_to_first": round(wall / base, 3)}  # fmt: skip
-    result = {
-        "device": jax.devices()[0].device_kind,
-        "jax": jax.__version__,
-        "args": vars(args),
-        "summary": summary,
-        "runs": results,
-    }
+    result = {**_train_process.header(args), "summary": summary, "runs": results}
     print(json.dumps(summary, indent=1))
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=1) + "\n")

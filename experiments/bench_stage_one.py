@@ -22,14 +22,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+import _train_process
+
 # compile_workers=0: each program compiles (or loads from the cache) inside its phase
 STAGE_ONE_ONLY = ("train.online_steps=0", "train.warmup_steps=0", "train.bc_steps=10",
                   "train.compile_workers=0")  # fmt: skip
@@ -40,17 +37,8 @@ CPU_SIZE = ("env.num_envs=4", "env.horizon=150", "train.num_demos=4", "train.eva
 
 def run(config: str, cache: Path, runs: Path, sets: list[str]) -> dict:
     """One Stage-I-only training process; its Stage I time and wall-clock."""
-    out = runs / str(len(list(runs.iterdir())))
-    cmd = [sys.executable, "-m", "iil_jax.train", "--config", config, "--set",
-           *STAGE_ONE_ONLY, f"train.run_dir={out}", *sets]  # fmt: skip
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
-    t0 = time.perf_counter()
-    done = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if done.returncode:
-        raise SystemExit(f"{' '.join(cmd)} failed:\n{done.stdout[-2000:]}{done.stderr[-2000:]}")
-    (metrics,) = out.glob("*/metrics.jsonl")
-    rows = [json.loads(line) for line in metrics.read_text().splitlines() if line]
+    args = ["--config", config, "--set", *STAGE_ONE_ONLY, *sets]
+    rows, wall = _train_process.train(args, runs, {"JAX_COMPILATION_CACHE_DIR": str(cache)})
     demos = next(r for r in rows if r["stage"] == "demos")
     return {"config": config, "demos_s": demos["time/demos_s"], "wall_s": wall}
 
@@ -70,12 +58,8 @@ def main() -> None:
         cold = run(args.second, tmp / "cold", tmp / "runs", args.set)
         first = run(args.first, tmp / "warm", tmp / "runs", args.set)
         warm = run(args.second, tmp / "warm", tmp / "runs", args.set)
-    import jax
-
     result = {
-        "device": jax.devices()[0].device_kind,
-        "jax": jax.__version__,
-        "args": vars(args),
+        **_train_process.header(args),
         "cold": cold,
         "first": first,
         "warm": warm,
