@@ -181,7 +181,10 @@ def read_run(run_dir: Path) -> list[dict]:
         mine = [m for m in lines if m.get("seed") == seed]
         evals = [(m["step"], m["eval/success_rate"], m["time/elapsed_s"])
                  for m in mine if "eval/success_rate" in m]  # fmt: skip
-        online = [m for m in mine if m.get("stage") == "online"]
+        # the training epochs' rows (an online evaluation logs a row of its own)
+        online = [
+            m for m in mine if m.get("stage") == "online" and "installer/intervention_rate" in m
+        ]
         reached = [(s, t) for s, v, t in evals if v >= TARGET]
         last = online[-3:]
         out.append({
