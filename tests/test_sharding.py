@@ -93,9 +93,18 @@ def _worst(ref, out) -> tuple[float, str]:
     return max(rows)
 
 
+class _Runs(dict):
+    """`_protocol_run(n)` for each device count, made at its first use (a test of one count
+    compiles no other)."""
+
+    def __missing__(self, devices: int):
+        self[devices] = _protocol_run(devices)
+        return self[devices]
+
+
 @pytest.fixture(scope="module")
 def runs():
-    return {n: _protocol_run(n) for n in COUNTS}
+    return _Runs()
 
 
 @pytest.mark.slow  # one more compilation of the protocol (~6 min on 2 cores)
@@ -121,7 +130,7 @@ def _spec(x) -> jax.sharding.PartitionSpec:
     return s.spec if isinstance(s, jax.sharding.NamedSharding) else sharding.REPLICATED
 
 
-@pytest.mark.slow  # the fixture compiles the protocol three times (~6 min each on 2 cores)
+@pytest.mark.slow  # the fixture compiles the protocol per device count (~6 min each, 2 cores)
 @pytest.mark.parametrize("devices", (2, 4))
 def test_each_part_of_the_state_lives_where_the_mesh_puts_it(runs, devices):
     ph, state, _, _ = runs[devices]
