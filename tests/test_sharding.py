@@ -112,12 +112,13 @@ def test_a_mesh_of_one_device_runs_the_sharded_programs_to_the_same_result(runs)
     """`mesh.force` puts one device's run through the sharded programs (what bench_scale.py
     --mesh-on-one times against the unsharded ones): the state is laid out on the mesh, and
     the protocol's outputs are those of the unsharded run."""
-    ph, state, out, _ = _protocol_run(1, "mesh.force=true")
+    ph, state, out, compiled = _protocol_run(1, "mesh.force=true")
     assert ph.mesh is not None and ph.mesh.size == 1
-    leaf = next(x for x in jax.tree.leaves(state.collector) if x.size)
-    assert isinstance(leaf.sharding, jax.sharding.NamedSharding) and _spec(leaf) == sharding.split(
-        0
-    )
+    # on one device XLA reports a split as replicated (the same layout); the arrays are the mesh's
+    for leaf in jax.tree.leaves(state):
+        assert isinstance(leaf.sharding, jax.sharding.NamedSharding)
+        assert leaf.sharding.mesh == ph.mesh
+    assert "init_placed" not in compiled and "collect_placed" not in compiled, compiled
     ref = runs[1][2]
     assert ref["demos"] == out["demos"]
     for part in ("records", "bc", "online"):
