@@ -153,10 +153,7 @@ def _folded_envs(
 def _split_envs(env: WindowInsertionEnv, num_envs: int, mesh: Any) -> ShardedBatchEnv:
     """`num_envs` worlds split over `mesh`: a `BatchEnv` of its share per device (under Warp,
     of an env whose contact buffer is sized for that share)."""
-    local = num_envs // mesh.size
-    if env.cfg.impl != "jax":
-        env = WindowInsertionEnv(dataclasses.replace(env.cfg, num_envs=local))
-    return ShardedBatchEnv(BatchEnv(env, local), mesh)
+    return ShardedBatchEnv(BatchEnv.sized(env, num_envs // mesh.size, exact=True), mesh)
 
 
 def init(
