@@ -403,3 +403,28 @@ def test_clearance_from_compiled_geometry():
             and m.body_rootid[m.geom_bodyid[i]] != m.body("buck").id
         ]
         assert all(m.geom_contype[i] == 0 and m.geom_conaffinity[i] == 0 for i in arm)
+
+
+@pytest.mark.slow  # Warp's kernels compile for the CPU
+def test_warp_reports_each_step_whose_solver_stops_at_its_limit_and_prints_nothing(capfd):
+    """Warp's kernels printed two lines for every world and substep whose Newton solve stopped
+    at its iteration limit (6.8-10 MB of log per GPU training run). The step reports it as
+    env/solver_iteration_limit instead, for that step alone (Warp's flag is sticky)."""
+    pytest.importorskip("warp")
+    from mujoco.mjx.third_party import mujoco_warp as mjw
+
+    from iil_jax.envs import BatchEnv
+
+    scene = SceneConfig(solver_iterations=1)  # one Newton iteration: the limit, once in motion
+    batch = BatchEnv(WindowInsertionEnv(EnvConfig(impl="warp", num_envs=2, scene=scene)), 2)
+    state = jax.jit(batch.reset)(jax.random.key(0))
+    stale = state.data._impl.overflow | int(mjw.OverflowType.ITERATIONS)  # as if set before
+    state = state.replace(data=state.data.replace(_impl=state.data._impl.replace(overflow=stale)))
+    step = jax.jit(batch.step)
+    hits = []
+    for _ in range(4):
+        state = step(state, jnp.tile(PUSH, (2, 1)))
+        hits.append(np.asarray(state.metrics["env/solver_iteration_limit"]).tolist())
+    # at rest one iteration converges, so the stale flag was cleared; moving, it does not
+    assert hits[0] == [0.0, 0.0] and hits[-1] == [1.0, 1.0]
+    assert "solver iterations limit" not in capfd.readouterr().out

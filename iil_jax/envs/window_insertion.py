@@ -81,7 +81,16 @@ class WindowInsertionEnv:
             # contact (measured), and costs nothing where it converges sooner
             warp_model = scene.build_spec(cfg.scene).compile()
             warp_model.opt.ls_iterations = max(cfg.scene.ls_iterations, 50)
-            self.step_model = mjx.put_model(warp_model, device=device, impl=cfg.impl)
+            step_model = mjx.put_model(warp_model, device=device, impl=cfg.impl)
+            # Warp prints a line from the kernel for every world and substep whose Newton solve
+            # stops at `iterations` (tens of thousands per run in contact); it is counted as
+            # env/solver_iteration_limit instead. Every other overflow warning stays on.
+            from mujoco.mjx.third_party import mujoco_warp as mjw
+
+            self._iteration_bit = int(mjw.OverflowType.ITERATIONS)
+            opt = step_model.opt._impl
+            opt = opt.replace(warn_overflow=opt.warn_overflow & ~self._iteration_bit)
+            self.step_model = step_model.replace(opt=step_model.opt.replace(_impl=opt))
             # Warp preallocates contacts for all worlds together and constraint rows per world
             per_world = cfg.warp_contacts_per_world
             self._step_template = mjx.make_data(
@@ -247,7 +256,7 @@ class WindowInsertionEnv:
             "success": jnp.zeros(()),
         }
         zero = jnp.zeros(())
-        metrics = self._metrics(summary, zero)
+        metrics = self._metrics(summary, zero, zero)
         obs, metrics = self._render_into(obs, metrics, data.qpos, images)
         return State(
             data=data,
@@ -322,6 +331,9 @@ class WindowInsertionEnv:
         def substep(d, _):
             return self._physics_substep(m, d, control), None
 
+        if c.impl == "warp":  # the bit is sticky: clear it, so it tells of this step only
+            overflow = data._impl.overflow & ~self._iteration_bit
+            data = data.replace(_impl=data._impl.replace(overflow=overflow))
         new_data, _ = jax.lax.scan(substep, data, None, length=c.n_substeps)
 
         finite = jnp.all(jnp.isfinite(new_data.qpos)) & jnp.all(jnp.isfinite(new_data.qvel))
@@ -353,7 +365,10 @@ class WindowInsertionEnv:
             "success": f32(success),
         }
         # (a diverged world's data is its last finite state, so its images are those too)
-        metrics = self._metrics(summary, f32(diverged))
+        at_limit = None
+        if c.impl == "warp":
+            at_limit = f32(jnp.any((new_data._impl.overflow & self._iteration_bit) != 0))
+        metrics = self._metrics(summary, f32(diverged), at_limit)
         obs, metrics = self._render_into(obs, metrics, new_data.qpos, images)
         return State(
             data=new_data,
@@ -491,8 +506,10 @@ class WindowInsertionEnv:
             obs["state"] = state.astype(jnp.float32)
         return obs, privileged
 
-    def _metrics(self, s: dict, diverged: jax.Array) -> dict[str, jax.Array]:
-        return {
+    def _metrics(
+        self, s: dict, diverged: jax.Array, at_limit: jax.Array | None
+    ) -> dict[str, jax.Array]:
+        out = {
             "env/insertion_depth": s["depth"],
             "env/lateral_error": s["lateral"],
             "env/angular_error_deg": jnp.rad2deg(s["angle"]),
@@ -504,6 +521,9 @@ class WindowInsertionEnv:
             "env/success": s["success"].astype(jnp.float32),
             "env/diverged": diverged,
         }
+        if self.cfg.impl == "warp":  # MJX's JAX solver does not report whether it converged
+            out["env/solver_iteration_limit"] = at_limit
+        return out
 
 
 def is_success(
