@@ -53,6 +53,12 @@ def summarise(stats: dict, control_dt: float) -> dict:
         "pivots": pivots,
         "peak_force_median_N": float(np.median(s["peak_force"])),
         "peak_force_max_N": float(s["peak_force"].max()),
+        # impl=warp: the share of the episodes' control steps in which Newton stopped at its limit
+        "solver_iteration_limit_share": (
+            float(s["solver_limit_steps"].sum() / s["steps"].sum())
+            if "solver_limit_steps" in s
+            else None
+        ),
         "failures": {
             "timeout": int((s["truncated"] & ~s["diverged"]).sum()),
             "diverged": int(s["diverged"].sum()),
@@ -156,6 +162,7 @@ def main() -> None:
             "peak force median / max (N)",
             f"{result['peak_force_median_N']:.0f} / {result['peak_force_max_N']:.0f}",
         ),
+        ("steps at the solver's limit", result["solver_iteration_limit_share"]),  # warp only
         ("failures", result["failures"]),
         ("compile / run (s)", f"{compile_s:.0f} / {run_s:.0f}"),
         ("device", result["device"]),

@@ -150,7 +150,8 @@ def evaluate_expert(
 ) -> dict[str, jax.Array]:
     """Runs every world's first episode to its end (success, drop, divergence or the horizon)
     in one while loop. Returns per-world (B,) arrays: success, steps (episode length),
-    terminated, truncated, diverged, recoveries, left/right pivots, peak contact force (N)."""
+    terminated, truncated, diverged, recoveries, left/right pivots, peak contact force (N), and
+    under impl=warp the steps whose solver stopped at its iteration limit."""
     horizon = installer.env.cfg.horizon
     n = batch_env.num_envs
     carry = init_carry(installer, batch_env, key)
@@ -167,6 +168,9 @@ def evaluate_expert(
         "pivots_right": zeros_i,
         "peak_force": jnp.zeros((n,), jnp.float32),
     }
+    at_limit = "env/solver_iteration_limit" in carry.state.metrics  # impl=warp only
+    if at_limit:
+        stats["solver_limit_steps"] = zeros_i
 
     def cond(loop):
         t, _, st = loop
@@ -178,6 +182,7 @@ def evaluate_expert(
         live = ~st["finished"]
         i32 = lambda b: (b & live).astype(jnp.int32)
         start, pivot = rec["recovery_start"], rec["pivot_start"]
+        limit_steps = st.get("solver_limit_steps")
         st = {
             "finished": st["finished"] | rec["done"],
             "success": st["success"] | (rec["success"] & live),
@@ -192,6 +197,9 @@ def evaluate_expert(
                 live, jnp.maximum(st["peak_force"], rec["max_contact_force"]), st["peak_force"]
             ),
         }
+        if at_limit:
+            hit = c.state.metrics["env/solver_iteration_limit"] > 0
+            st["solver_limit_steps"] = limit_steps + i32(hit)
         return t + 1, c, st
 
     _, _, stats = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), carry, stats))
