@@ -190,6 +190,9 @@ def read_run(run_dir: Path) -> list[dict]:
         out.append({
             "seed": seed,
             "success": ev["eval/success_rate"],
+            "after_bc": next(
+                (m["eval/success_rate"] for m in mine
+                 if m.get("stage") == "after_bc" and "eval/success_rate" in m), None),
             "episodes": ev["eval/episodes"],
             "failures": {k[len("eval/failure/"):]: v for k, v in ev.items()
                          if k.startswith("eval/failure/")},
@@ -255,11 +258,18 @@ def write_report(table: dict, out: Path, args) -> str:
         "with a 95% t-interval. Steps and minutes to 90%: the first evaluation at or above 90%, "
         "mean over the seeds that reached it (n/N). Takeover minutes are simulated time summed "
         "over all worlds; the intervention rate is the share of steps the installer drove, "
-        "mean of the last 3 epochs.",
+        "mean of the last 3 epochs."
+        + (
+            f" {args.jobs} runs shared the machine at a time (`--jobs`), so a run's minutes are "
+            "not its minutes alone."
+            if args.jobs > 1
+            else ""
+        ),
         "",
-        "| method | best setting | seeds | success (95% CI) | paper | env steps to 90% | "
-        "min to 90% | takeover min | final interv. rate | failures (all seeds) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---|",
+        "| method | best setting | seeds | success (95% CI) | paper | after BC | "
+        "seeds >= 90% at the end | env steps to 90% | min to 90% | takeover min | "
+        "final interv. rate | failures (all seeds) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     best = {}
     for method in [m for m in PAPER if m in table]:
@@ -278,12 +288,28 @@ def write_report(table: dict, out: Path, args) -> str:
         lines.append(
             f"| {PAPER[method][0]} (`{method}`) | {setting} | {len(seeds)} | "
             f"{100 * mean:.1f}% ({100 * lo:.1f}-{100 * hi:.1f}) | {PAPER[method][1]:.1f}% | "
+            f"{_fmt(_mean([s['after_bc'] for s in seeds]), '{:.1%}')} | "
+            f"{sum(s['success'] >= TARGET for s in seeds)}/{len(seeds)} | "
             f"{steps} ({len(hit)}/{len(seeds)}) | "
             f"{_fmt(_mean([s['min_to_target'] for s in hit]))} | "
             f"{_fmt(_mean([s['takeover_min'] for s in seeds]))} | "
             f"{_fmt(_mean([s['final_intervention_rate'] for s in seeds]), '{:.1%}')} | "
             f"{fail_text or 'none'} |"
         )  # fmt: skip
+    lines += [
+        "",
+        "## Held-out success at each evaluation",
+        "",
+        "Each method's best setting, mean over its seeds (env steps of Stage III).",
+        "",
+    ]
+    for method, setting in best.items():
+        at: dict[int, list[float]] = {}
+        for s in table[method][setting]["seeds"]:
+            for step, v in s["curve_success"]:
+                at.setdefault(int(step), []).append(v)
+        row = ", ".join(f"{step:,}: {100 * np.mean(v):.1f}%" for step, v in sorted(at.items()))
+        lines.append(f"- `{method}` ({setting}): {row}")
     lines += [
         "",
         "## Every run",
@@ -314,7 +340,9 @@ def plot(table: dict, out: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, (ax_s, ax_i) = plt.subplots(1, 2, figsize=(11, 4))
-    for method in [m for m in PAPER if m in table]:
+    flat = []  # (axis, mean, low, high, colour, label): one point only, e.g. BC's demos
+    for i, method in enumerate(m for m in PAPER if m in table):
+        colour = f"C{i}"  # one colour per method on both panels
         setting, cell = max(table[method].items(), key=lambda kv: kv[1]["success"][0])
         label = f"{PAPER[method][0]} ({setting})"
         for ax, key in ((ax_s, "curve_success"), (ax_i, "curve_intervention")):
@@ -323,8 +351,14 @@ def plot(table: dict, out: Path) -> Path:
                 continue
             grid = np.unique(np.concatenate([c[:, 0] for c in curves]))
             ys = np.stack([np.interp(grid, c[:, 0], c[:, 1]) for c in curves])
-            (line,) = ax.plot(grid, ys.mean(0), label=label)
-            ax.fill_between(grid, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.2)
+            if len(grid) == 1:
+                flat.append((ax, ys.mean(), ys.min(), ys.max(), colour, label))
+                continue
+            ax.plot(grid, ys.mean(0), color=colour, label=label)
+            ax.fill_between(grid, ys.min(0), ys.max(0), color=colour, alpha=0.2)
+    for ax, mean, low, high, colour, label in flat:  # drawn across the others' steps
+        ax.axhline(mean, color=colour, linestyle="--", label=f"{label}, no Stage III")
+        ax.axhspan(low, high, color=colour, alpha=0.1)
     ax_s.set(xlabel="env steps (Stage III)", ylabel="held-out success", ylim=(-0.02, 1.02))
     ax_i.set(xlabel="env steps (Stage III)", ylabel="intervention rate (share of steps)")
     ax_s.legend(fontsize=8)
@@ -360,7 +394,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--max-runs", type=int, default=0, help="train at most this many, then report")
     p.add_argument("--report-only", action="store_true", help="train nothing")
     args = p.parse_args(argv)
-    args.argv = list(sys.argv[1:] if argv is None else argv)
+    # the command that trains these runs (and resumes them); --report-only changes no figure
+    args.argv = [a for a in (sys.argv[1:] if argv is None else argv) if a != "--report-only"]
     unknown = set(args.methods.split(",")) - set(PAPER)
     if unknown:
         p.error(f"--methods: unknown {', '.join(sorted(unknown))}; known: {', '.join(PAPER)}")

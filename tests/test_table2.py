@@ -114,3 +114,21 @@ def test_the_table_resumes_where_it_stopped(tmp_path):
     assert (tmp_path / "fig3.png").stat().st_size > 0
     text = (tmp_path / "table2.md").read_text()
     assert "Ours (full)" in text and "BC" in text and "93.3%" in text
+
+
+def test_the_committed_table_is_what_the_report_makes_of_its_runs(tmp_path):
+    """experiments/table2/ holds the H100 table's run files (no checkpoints) and its report:
+    redrawn from those files, the report is the committed one, figure for figure."""
+    import shutil
+
+    committed = _FILE.parent / "table2"
+    shutil.copytree(committed / "runs", tmp_path / "runs")
+    command = (committed / "table2.md").read_text().split("`")[1].split()[2:]  # after the script
+    out = command.index("--out") + 1
+    assert table2.main([*command[:out], str(tmp_path), *command[out + 1 :], "--report-only"]) == 0
+    want = json.loads((committed / "table2.json").read_text())
+    assert json.loads((tmp_path / "table2.json").read_text()) == want
+    body = lambda p: p.read_text().split("\n", 3)[3]  # the header names its --out
+    assert body(tmp_path / "table2.md") == body(committed / "table2.md")
+    assert len(want["table"]) == 5 and want["best"]["qc_fql"] == "utd200"
+    assert [s["seed"] for s in want["table"]["qc_fql"]["utd200"]["seeds"]] == [0, 1, 2, 3, 4]
