@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from iil_jax.envs import BatchEnv, EnvConfig, InitialCondition, WindowInsertionEnv
+from iil_jax.envs import ACTION_DIM, BatchEnv, EnvConfig, InitialCondition, WindowInsertionEnv
 from iil_jax.envs.mjx_data import shared_leaves
 from iil_jax.envs.wrappers import SeedFoldedEnv, resolve_batch_mode
 
@@ -31,6 +31,33 @@ def jit_batch(env, batch_env):
 def test_batch_mode_defaults_to_map_on_cpu():
     assert resolve_batch_mode("auto") == ("map" if jax.default_backend() == "cpu" else "vmap")
     assert resolve_batch_mode("vmap") == "vmap"
+
+
+def test_a_worlds_step_and_reset_are_traced_once_for_every_program_that_calls_them(monkeypatch):
+    """A run's programs (demonstrations, collection, evaluation) all step and reset worlds, in
+    batches of their own sizes, mapped or vmapped. Tracing MJX is slow Python work (a run's
+    tracing took 67 s on 2 cores before, 20 s after), so one world's step and reset are traced
+    once for all of them."""
+    traces = {"_step": 0, "_reset": 0}
+    for name in traces:
+        original = getattr(WindowInsertionEnv, name)
+
+        def counted(self, *args, _original=original, _name=name, **kwargs):
+            traces[_name] += 1
+            return _original(self, *args, **kwargs)
+
+        monkeypatch.setattr(WindowInsertionEnv, name, counted)
+    key = jax.random.key(0)
+    for mode in ("map", "vmap"):
+        env = WindowInsertionEnv(EnvConfig(batch_mode=mode))
+        traces.update(_step=0, _reset=0)
+        for n in (2, 3):  # e.g. the training worlds and the demonstration worlds
+            batch = BatchEnv(env, n)
+            state = jax.eval_shape(batch.reset, key)
+            actions = jnp.zeros((n, ACTION_DIM))
+            jax.jit(batch.step).lower(state, actions)  # collection: auto-reset
+            jax.jit(batch.step_worlds).lower(state, actions)  # evaluation: no reset
+        assert traces == {"_step": 1, "_reset": 1}, mode
 
 
 def test_randomisation_varies_per_world(batch_env, jit_batch):

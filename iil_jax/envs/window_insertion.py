@@ -106,6 +106,14 @@ class WindowInsertionEnv:
         # pixels mode: a JAX ray caster (render.py), which runs on CPU and inside vmap alike
         self.renderer = self.build_renderer() if cfg.obs_mode == "pixels" else None
         self._gravity = float(-self.mj_model.opt.gravity[2])
+        # One world's reset, step and controller terms, each jitted once for the env: a run's
+        # programs (demonstrations, collection, evaluation, init) all call them, and a nested
+        # jit is traced once per shape for all of its callers rather than once per caller
+        # (tracing MJX is slow Python work). XLA inlines nested jits: the compiled programs
+        # are the same.
+        self._jit_reset = jax.jit(self._reset, static_argnames="images")
+        self._jit_step = jax.jit(self._step, static_argnames="images")
+        self._jit_arm_dynamics = jax.jit(self._arm_dynamics)
 
     def build_renderer(self) -> render.Renderer:
         """The ray caster, each camera culled to the geoms it can see around the insertion: at
@@ -146,6 +154,9 @@ class WindowInsertionEnv:
 
     def arm_dynamics(self, qpos: jax.Array, qvel: jax.Array) -> osc.ArmDynamics:
         """Tcp pose, Jacobians, arm mass matrix and bias at the full model's (qpos, qvel)."""
+        return self._jit_arm_dynamics(qpos, qvel)
+
+    def _arm_dynamics(self, qpos: jax.Array, qvel: jax.Array) -> osc.ArmDynamics:
         arm = self.info.arm_qpos_adr
         return osc.arm_dynamics(
             self.arm_model, self._arm_template, self.info, qpos[arm], qvel[self.info.arm_dof_adr]
@@ -206,6 +217,9 @@ class WindowInsertionEnv:
 
         images=False (pixels mode): leave the camera images out of `obs`, for a caller that
         renders a whole batch at once (`BatchEnv`)."""
+        return self._jit_reset(key, init, images=images)
+
+    def _reset(self, key: jax.Array, init: InitialCondition | None, images: bool) -> State:
         key_init, key_next = jax.random.split(key)
         # the observation noise draws from a stream of its own: the start, and the restarts the
         # batch wrapper draws from `rng`, are the same whatever the obs mode and noise
@@ -295,6 +309,9 @@ class WindowInsertionEnv:
         """One 10 Hz control step: target update, suction logic, 50 OSC+physics substeps.
 
         images=False: as in `reset`."""
+        return self._jit_step(state, action, images=images)
+
+    def _step(self, state: State, action: jax.Array, images: bool) -> State:
         c, info = self.cfg, self.info
         action = jnp.clip(jnp.nan_to_num(action), -1.0, 1.0)
         data = state.data
