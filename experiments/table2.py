@@ -51,18 +51,20 @@ PAPER = {
     "fql_h1": ("Flow 1-step TD", 0.0),
 }
 # the sweep every online method gets: the update-to-data ratio (updates per 20-step epoch of
-# all worlds); HIL-SERL also gets its reference code's own setting (gamma 0.97, two critic
-# steps per actor step)
+# all worlds); HIL-SERL also gets its reference code's own setting: gamma 0.97, two critic
+# steps per actor step, and every intervened step in the demonstration buffer as well as the
+# online one (its actor inserts them into both), so half of each batch is demos and takeovers
 SWEEP = {
     "utd200": ("train.updates_per_epoch=200",),
     "utd2000": ("train.updates_per_epoch=2000",),
 }
 EXTRA = {
     "hil_serl": {
-        "utd2000_g0.97_cta2": (
+        "reference": (
             "train.updates_per_epoch=2000",
             "agent.discount=0.97",
             "agent.critic_actor_ratio=2",
+            "train.interventions_offline=true",
         )
     }
 }

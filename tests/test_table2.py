@@ -65,6 +65,23 @@ def test_a_run_gets_the_shared_its_methods_and_its_settings_overrides_in_that_or
     assert theirs.index("train.updates_per_epoch=7") < len(theirs) - 1
 
 
+def test_every_planned_run_is_a_valid_config_of_its_method(tmp_path):
+    """A sweep key that a method's config does not have, or a value it refuses, fails here on
+    the CPU rather than after a GPU machine was started."""
+    from iil_jax import config as config_lib
+
+    args = table2.parse(["--out", "x"])
+    for run in table2.plan(list(table2.PAPER), [0, 1]):
+        cmd = table2.command(run, tmp_path, args)
+        path, sets = cmd[cmd.index("--config") + 1], cmd[cmd.index("--set") + 1 :]
+        cfg = config_lib.load_config(path, sets)
+        assert cfg.train.method == run["method"]
+    hil = table2.EXTRA["hil_serl"]["reference"]
+    cfg = config_lib.load_config(table2.ROOT / "configs" / "hil_serl.yaml", list(hil))
+    assert cfg.train.interventions_offline and cfg.agent.critic_actor_ratio == 2
+    assert cfg.agent.discount == 0.97
+
+
 def test_bad_arguments_are_refused_naming_the_flag(capsys):
     for argv, flag in (
         (["--methods", "ppo"], "--methods"),
