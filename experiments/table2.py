@@ -40,6 +40,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 # the paper's Table 2 (held-out success, %)
@@ -178,6 +179,7 @@ def read_run(run_dir: Path) -> list[dict]:
     """Per seed: final success, curves and the installer's totals, from one run directory."""
     lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines() if x]
     final = json.loads((run_dir / "final_eval.json").read_text())
+    dt = yaml.safe_load((run_dir / "config.yaml").read_text())["env"]["control_dt"]
     out = []
     for seed, ev in zip(final["seeds"], final["per_seed"], strict=True):
         mine = [m for m in lines if m.get("seed") == seed]
@@ -189,6 +191,7 @@ def read_run(run_dir: Path) -> list[dict]:
         ]
         reached = [(s, t) for s, v, t in evals if v >= TARGET]
         last = online[-3:]
+        by_episode = [(m["step"], r) for m in online if (r := _episode_rate(m, dt)) is not None]
         out.append({
             "seed": seed,
             "success": ev["eval/success_rate"],
@@ -206,10 +209,26 @@ def read_run(run_dir: Path) -> list[dict]:
             "final_intervention_rate": (
                 float(np.mean([m["installer/intervention_rate"] for m in last])) if last else None
             ),
+            "final_episode_intervention_rate": (
+                float(np.mean([r for _, r in by_episode[-3:]])) if by_episode else None
+            ),
             "curve_success": [(s, v) for s, v, _ in evals],
             "curve_intervention": [(m["step"], m["installer/intervention_rate"]) for m in online],
+            "curve_intervention_episodes": by_episode,
         })  # fmt: skip
     return out
+
+
+def _episode_rate(row: dict, control_dt: float) -> float | None:
+    """The share of steps the installer drove in the episodes that ended in an epoch (their
+    takeover seconds over their length), or None where none ended. The epoch's share of steps
+    depends on where the worlds are in their episodes: in the first epochs every world is in its
+    first seconds, before a stall can be called. This one has a bias of its own: the first
+    episodes to end are the short ones."""
+    steps, takeover_s = row.get("installer/episode/steps"), row.get("installer/episode/takeover_s")
+    if steps is None or takeover_s is None or not (math.isfinite(steps) and steps > 0):
+        return None
+    return takeover_s / (control_dt * steps)
 
 
 def interval(values: list[float]) -> tuple[float, float, float]:
@@ -314,6 +333,38 @@ def write_report(table: dict, out: Path, args) -> str:
         lines.append(f"- `{method}` ({setting}): {row}")
     lines += [
         "",
+        "## Intervention rate, two ways",
+        "",
+        "Each online method's best setting, mean over its seeds: the share of steps the installer "
+        "drove in each epoch (Fig. 3, middle), and in the episodes that ended in each epoch "
+        "(Fig. 3, right; in the first epochs every world is in its first seconds, so the first "
+        "measure starts low). First epoch with a value, the peak, and the mean of the last 3.",
+        "",
+        "| method | setting | per epoch: first / peak / last 3 | ended episodes: first / peak "
+        "/ last 3 |",
+        "|---|---|---|---|",
+    ]
+    for method, setting in best.items():
+        seeds = table[method][setting]["seeds"]
+        cells = []
+        for key in ("curve_intervention", "curve_intervention_episodes"):
+            at: dict[int, list[float]] = {}
+            for s in seeds:
+                for step, v in s[key]:
+                    at.setdefault(int(step), []).append(v)
+            curve = [(step, float(np.mean(v))) for step, v in sorted(at.items())]
+            if not curve:
+                cells.append("-")
+                continue
+            peak = max(curve, key=lambda c: c[1])
+            cells.append(
+                f"{curve[0][1]:.1%} ({curve[0][0]:,}) / {peak[1]:.1%} ({peak[0]:,}) / "
+                f"{np.mean([v for _, v in curve[-3:]]):.1%}"
+            )
+        if cells != ["-", "-"]:
+            lines.append(f"| `{method}` | {setting} | {cells[0]} | {cells[1]} |")
+    lines += [
+        "",
         "## Every run",
         "",
         "| method | setting | overrides | seed | success | env steps | wall min | run |",
@@ -341,13 +392,18 @@ def plot(table: dict, out: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax_s, ax_i) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (ax_s, ax_i, ax_e) = plt.subplots(1, 3, figsize=(16, 4))
     flat = []  # (axis, mean, low, high, colour, label): one point only, e.g. BC's demos
     for i, method in enumerate(m for m in PAPER if m in table):
         colour = f"C{i}"  # one colour per method on both panels
         setting, cell = max(table[method].items(), key=lambda kv: kv[1]["success"][0])
         label = f"{PAPER[method][0]} ({setting})"
-        for ax, key in ((ax_s, "curve_success"), (ax_i, "curve_intervention")):
+        panels = (
+            (ax_s, "curve_success"),
+            (ax_i, "curve_intervention"),
+            (ax_e, "curve_intervention_episodes"),
+        )
+        for ax, key in panels:
             curves = [np.asarray(s[key], float) for s in cell["seeds"] if len(s[key])]
             if not curves:
                 continue
@@ -363,8 +419,11 @@ def plot(table: dict, out: Path) -> Path:
         ax.axhspan(low, high, color=colour, alpha=0.1)
     ax_s.set(xlabel="env steps (Stage III)", ylabel="held-out success", ylim=(-0.02, 1.02))
     ax_i.set(xlabel="env steps (Stage III)", ylabel="intervention rate (share of steps)")
+    ax_e.set(
+        xlabel="env steps (Stage III)", ylabel="share of steps driven, episodes ended per epoch"
+    )
     ax_s.legend(fontsize=8)
-    for ax in (ax_s, ax_i):
+    for ax in (ax_s, ax_i, ax_e):
         ax.grid(alpha=0.3)
     fig.tight_layout()
     path = out / "fig3.png"
