@@ -155,14 +155,44 @@ def test_a_folded_warp_state_leaves_the_seed_vmap_with_its_shared_buffers_unbatc
     assert not any(jax.tree.leaves(shared_leaves(state.obs)))
 
 
-def _folded_rollout(impl: str, batch_mode: str, seeds: int = 2, worlds: int = 2, steps: int = 3):
+def test_a_warp_sweep_folds_on_a_mesh_of_fewer_devices_than_seeds():
+    """4 seeds on 2 devices: the folded batch's Warp contact counter is one per device, and it
+    leaves the seed vmap in one seed's shape, as Warp's other shared buffers do (this fold
+    raised before). Traced, never stepped."""
+    pytest.importorskip("warp")
+    from iil_jax.sharding import MeshConfig, make_mesh
+    from iil_jax.training import phases
+
+    env = WindowInsertionEnv(EnvConfig(impl="warp", num_envs=2, batch_mode="vmap"))
+    batch = phases._split_envs(env, 8, make_mesh(MeshConfig(devices=2)))
+    folded = SeedFoldedEnv(BatchEnv.sized(env, 2, exact=True), batch, 4)
+    assert jax.eval_shape(batch.reset, jax.random.key(0)).data._impl.nacon.shape == (2,)
+    keys = jax.random.split(jax.random.key(0), 4)
+    state = jax.eval_shape(jax.vmap(folded.reset), keys)
+    assert state.data.qpos.shape[:2] == (4, 2) and state.data._impl.nacon.shape == (1,)
+    stepped = jax.eval_shape(jax.vmap(folded.step), state, jnp.zeros((4, 2, ACTION_DIM)))
+    assert jax.tree.map(lambda a: a.shape, stepped) == jax.tree.map(lambda a: a.shape, state)
+
+
+def _folded_rollout(
+    impl: str, batch_mode: str, seeds: int = 2, worlds: int = 2, steps: int = 3, devices: int = 0
+):
     """(folded, per seed alone): reset + `steps` steps of random actions of `seeds` seeds'
     worlds, once vmapped over seeds through a `SeedFoldedEnv`, once each seed alone; the first
-    world's episode ends at the first step, so the fold's auto-reset is exercised."""
+    world's episode ends at the first step, so the fold's auto-reset is exercised. `devices`:
+    the folded batch split over a mesh of that many devices, as a sweep's on several GPUs."""
+    from iil_jax.sharding import MeshConfig, make_mesh
+    from iil_jax.training import phases
+
     cfg = EnvConfig(impl=impl, num_envs=worlds, batch_mode=batch_mode, horizon=steps + 2)
     env = WindowInsertionEnv(cfg)
-    local = BatchEnv.sized(env, worlds)
-    folded = SeedFoldedEnv(local, BatchEnv.sized(env, seeds * worlds), seeds)
+    local = BatchEnv.sized(env, worlds, exact=True)
+    if devices:
+        mesh = make_mesh(MeshConfig(devices=devices))
+        batch = phases._split_envs(env, seeds * worlds, mesh)
+    else:
+        batch = BatchEnv.sized(env, seeds * worlds, exact=True)
+    folded = SeedFoldedEnv(local, batch, seeds)
     keys = jax.random.split(jax.random.key(7), seeds)
     actions = jax.random.uniform(jax.random.key(8), (steps, seeds, worlds, 7), minval=-1, maxval=1)
     actions = actions.at[..., 6].set(1.0)  # suction held: no episode ends by a drop
@@ -192,7 +222,9 @@ def _assert_folded_equal(got, want, atol: float):
         mine = jax.tree.map(lambda g, s=s: g[s], got)
         jax.tree.map(lambda g, w: np.testing.assert_allclose(g, w, atol=atol, rtol=0), mine, ws)
     steps = np.asarray(got[-1])  # [S, T, worlds] step counters: the timed-out world restarted
-    assert steps[:, -1, 0].tolist() == [2, 2] and steps[:, -1, 1].tolist() == [3, 3]
+    assert steps[:, -1, 0].tolist() == [2] * len(want) and steps[:, -1, 1].tolist() == [3] * len(
+        want
+    )
 
 
 def test_folded_seeds_step_as_each_seed_alone():
@@ -209,6 +241,15 @@ def test_folded_seeds_under_warp_step_as_each_seed_alone():
     near zero in free motion) 3.7e-4."""
     pytest.importorskip("warp")
     _assert_folded_equal(*_folded_rollout("warp", "vmap"), atol=1e-3)
+
+
+@pytest.mark.slow  # Warp's kernels compile for the CPU
+def test_folded_seeds_under_warp_on_a_mesh_of_fewer_devices_step_as_each_seed_alone():
+    """4 seeds on 2 devices: each device steps one Warp batch of its 2 seeds' worlds. Warp's
+    contact counter is one per device there, not one per seed; it is handed to that device's
+    seeds and taken back from the first of them (folding it raised before)."""
+    pytest.importorskip("warp")
+    _assert_folded_equal(*_folded_rollout("warp", "vmap", seeds=4, devices=2), atol=1e-3)
 
 
 @pytest.mark.parametrize("worlds", ("batch_env", "eval_env", "demo_env"))

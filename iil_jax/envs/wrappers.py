@@ -283,17 +283,29 @@ def _fold_tree(tree: Any) -> Any:
     return jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), tree)
 
 
+def _copies(big: tuple[int, ...], one: tuple[int, ...], seeds: int) -> int:
+    """How many copies of a leaf of shape `one` the folded leaf of shape `big` holds end to end,
+    where those are fewer than the seeds and divide them (one per device of a mesh), else 0."""
+    if not one or big[1:] != one[1:] or one[0] == 0 or big[0] % one[0]:
+        return 0
+    n = big[0] // one[0]
+    return n if 1 < n < seeds and seeds % n == 0 else 0
+
+
 def _fold_state(state: State, folded: State) -> State:
     """The seeds' states (leaves ``[S, ...]``) as one state of the folded batch, in the structure
     of `folded` (its shapes): a leaf of every world, or of Warp's contact buffer sized for the
     worlds, is laid out seed-major; a leaf of one fixed size (Warp's contact counter, per-step
-    scratch) is taken from the first seed."""
+    scratch) is taken from the first seed, or on a mesh of D devices, whose folded batch holds
+    one per device, from the first seed of each device's (the seeds are split in D runs)."""
 
     def fold(x, t):
         if x.ndim >= 2 and t.shape == (x.shape[0] * x.shape[1], *x.shape[2:]):
             return x.reshape(t.shape)
         if t.shape == x.shape[1:]:
             return x[0]
+        if devices := _copies(t.shape, x.shape[1:], x.shape[0]):
+            return x[:: x.shape[0] // devices].reshape(t.shape)
         raise ValueError(f"cannot fold a state leaf {x.shape} into the folded batch's {t.shape}")
 
     leaves, _ = jax.tree.flatten(state)
@@ -305,7 +317,8 @@ def _unfold_state(state: State, local: State, shared: Any, seeds: int) -> State:
     """The inverse of `_fold_state`: the folded batch's state as ``[S, ...]`` states in the
     structure of `local` (one seed's shapes); a fixed-size leaf is given to every seed. A leaf
     of Warp's shared buffers (`shared`, per-step scratch) stays unbatched, in one seed's shape:
-    its first seed's part, or itself where the sizes agree."""
+    its first seed's part, or itself where the sizes agree. On a mesh a fixed-size leaf held
+    once per device goes to each of that device's seeds."""
 
     def unfold(y, t, s):
         if t.ndim >= 1 and y.shape == (seeds * t.shape[0], *t.shape[1:]):
@@ -313,6 +326,9 @@ def _unfold_state(state: State, local: State, shared: Any, seeds: int) -> State:
             return y[0] if s else y
         if y.shape == t.shape:
             return y if s else jnp.broadcast_to(y, (seeds, *t.shape))
+        if devices := _copies(y.shape, t.shape, seeds):
+            y = y.reshape((devices, *t.shape))
+            return y[0] if s else jnp.repeat(y, seeds // devices, axis=0)
         raise ValueError(f"cannot unfold a state leaf {y.shape} into one seed's {t.shape}")
 
     leaves, _ = jax.tree.flatten(state)
