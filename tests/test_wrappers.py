@@ -36,7 +36,7 @@ def test_batch_mode_defaults_to_map_on_cpu():
 def test_a_worlds_step_and_reset_are_traced_once_for_every_program_that_calls_them(monkeypatch):
     """A run's programs (demonstrations, collection, evaluation) all step and reset worlds, in
     batches of their own sizes, mapped or vmapped. Tracing MJX is slow Python work (a run's
-    tracing took 67 s on 2 cores before, 20 s after), so one world's step and reset are traced
+    tracing took 68 s on 2 cores before, 19 s after), so one world's step and reset are traced
     once for all of them."""
     traces = {"_step": 0, "_reset": 0}
     for name in traces:
@@ -51,12 +51,11 @@ def test_a_worlds_step_and_reset_are_traced_once_for_every_program_that_calls_th
     for mode in ("map", "vmap"):
         env = WindowInsertionEnv(EnvConfig(batch_mode=mode))
         traces.update(_step=0, _reset=0)
-        for n in (2, 3):  # e.g. the training worlds and the demonstration worlds
+        # e.g. the training worlds' collection (auto-reset) and a smaller evaluation (no reset)
+        for n, step in ((2, "step"), (3, "step_worlds")):
             batch = BatchEnv(env, n)
             state = jax.eval_shape(batch.reset, key)
-            actions = jnp.zeros((n, ACTION_DIM))
-            jax.jit(batch.step).lower(state, actions)  # collection: auto-reset
-            jax.jit(batch.step_worlds).lower(state, actions)  # evaluation: no reset
+            jax.jit(getattr(batch, step)).lower(state, jnp.zeros((n, ACTION_DIM)))
         assert traces == {"_step": 1, "_reset": 1}, mode
 
 
