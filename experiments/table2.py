@@ -209,9 +209,6 @@ def read_run(run_dir: Path) -> list[dict]:
             "final_intervention_rate": (
                 float(np.mean([m["installer/intervention_rate"] for m in last])) if last else None
             ),
-            "final_episode_intervention_rate": (
-                float(np.mean([r for _, r in by_episode[-3:]])) if by_episode else None
-            ),
             "curve_success": [(s, v) for s, v, _ in evals],
             "curve_intervention": [(m["step"], m["installer/intervention_rate"]) for m in online],
             "curve_intervention_episodes": by_episode,
@@ -257,6 +254,16 @@ def summarise(runs: list[dict], out: Path) -> dict:
         for cell in settings.values():
             cell["success"] = interval([s["success"] for s in cell["seeds"]])
     return table
+
+
+def _mean_curve(seeds: list[dict], key: str) -> list[tuple[int, float]]:
+    """A curve of every seed (`key`: (step, value) pairs), averaged over the seeds at each step
+    any of them logged."""
+    at: dict[int, list[float]] = {}
+    for s in seeds:
+        for step, v in s[key]:
+            at.setdefault(int(step), []).append(v)
+    return [(step, float(np.mean(v))) for step, v in sorted(at.items())]
 
 
 def _fmt(x, spec="{:.1f}", none="-"):
@@ -325,11 +332,8 @@ def write_report(table: dict, out: Path, args) -> str:
         "",
     ]
     for method, setting in best.items():
-        at: dict[int, list[float]] = {}
-        for s in table[method][setting]["seeds"]:
-            for step, v in s["curve_success"]:
-                at.setdefault(int(step), []).append(v)
-        row = ", ".join(f"{step:,}: {100 * np.mean(v):.1f}%" for step, v in sorted(at.items()))
+        curve = _mean_curve(table[method][setting]["seeds"], "curve_success")
+        row = ", ".join(f"{step:,}: {100 * v:.1f}%" for step, v in curve)
         lines.append(f"- `{method}` ({setting}): {row}")
     lines += [
         "",
@@ -348,11 +352,7 @@ def write_report(table: dict, out: Path, args) -> str:
         seeds = table[method][setting]["seeds"]
         cells = []
         for key in ("curve_intervention", "curve_intervention_episodes"):
-            at: dict[int, list[float]] = {}
-            for s in seeds:
-                for step, v in s[key]:
-                    at.setdefault(int(step), []).append(v)
-            curve = [(step, float(np.mean(v))) for step, v in sorted(at.items())]
+            curve = _mean_curve(seeds, key)
             if not curve:
                 cells.append("-")
                 continue
@@ -395,7 +395,7 @@ def plot(table: dict, out: Path) -> Path:
     fig, (ax_s, ax_i, ax_e) = plt.subplots(1, 3, figsize=(16, 4))
     flat = []  # (axis, mean, low, high, colour, label): one point only, e.g. BC's demos
     for i, method in enumerate(m for m in PAPER if m in table):
-        colour = f"C{i}"  # one colour per method on both panels
+        colour = f"C{i}"  # one colour per method on every panel
         setting, cell = max(table[method].items(), key=lambda kv: kv[1]["success"][0])
         label = f"{PAPER[method][0]} ({setting})"
         panels = (
