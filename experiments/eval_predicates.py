@@ -14,7 +14,7 @@ Pilots: `demonstrator` (the scripted expert with the human aim of Stage I), `exp
 aim), `noisy` or `noisy:SIGMA` (the demonstrator with N(0, SIGMA^2) action noise, 0.3 by
 default: a stand-in for an imperfect learned policy), `push` (a straight push), or
 `run:RUN_DIR` (a trained checkpoint's agent, executing its chunks as in training; a policy or
-export directory works too).
+export directory works too; `run:RUN_DIR@K` for the K-th seed of a sweep).
 
 Examples:
   python experiments/eval_predicates.py --episodes 64 --steps 300          # CPU, ~30 min
@@ -34,6 +34,7 @@ import jax
 import numpy as np
 import yaml
 
+from iil_jax import config as config_lib
 from iil_jax import evaluate
 from iil_jax.envs import BatchEnv, EnvConfig, WindowInsertionEnv
 from iil_jax.installer import judge, perception
@@ -41,6 +42,7 @@ from iil_jax.installer import predicates as P
 from iil_jax.installer.config import HUMAN_AIM, InstallerConfig
 from iil_jax.installer.expert import Installer
 from iil_jax.installer.sharing import ControlSharing
+from iil_jax.training.loop import seed_slice
 
 # Installer settings compared, as overrides of InstallerConfig: "before" is the calibration the
 # predicates had before they were judged by their consequences; "default" is today's.
@@ -62,12 +64,27 @@ SETTINGS = {"before": BEFORE, "default": {}}
 def make_pilot(name: str, env: WindowInsertionEnv) -> tuple[judge.Pilot, dict]:
     """(pilot, description) for a pilot name (see the module docstring)."""
     if name.startswith("run:"):
-        # a run directory (or one of its checkpoints), or a policy / export directory
-        cfg, agent, _, _ = evaluate.restore_source(name[4:])
+        # a run directory (or one of its checkpoints), or a policy / export directory; one seed
+        # of a sweep as run:RUN_DIR@K, K its index in the sweep
+        source, at, index = name[4:].rpartition("@")
+        if not (at and index.isdigit()):
+            source, index = name[4:], None
+        try:
+            cfg, agent, seeds, _ = evaluate.restore_source(
+                source, seed_index=None if index is None else int(index)
+            )
+        except config_lib.ConfigError as e:
+            raise SystemExit(f"{name}: {e}") from None
+        if index is None and len(seeds) > 1:
+            raise SystemExit(f"{name}: a sweep of seeds {seeds}; name one as "
+                             f"run:{source}@K, K from 0 to {len(seeds) - 1}")  # fmt: skip
+        i = int(index or 0)
+        agent = seed_slice(agent, i, len(seeds))
         if cfg.env.obs_mode != env.cfg.obs_mode:
             raise SystemExit(f"{name}: trained on obs_mode={cfg.env.obs_mode}, env has "
                              f"{env.cfg.obs_mode}; pass --obs-mode {cfg.env.obs_mode}")  # fmt: skip
-        return judge.agent_pilot(agent, cfg.agent.horizon), {"method": cfg.train.method}
+        desc = {"method": cfg.train.method, "seed": seeds[i]}
+        return judge.agent_pilot(agent, cfg.agent.horizon), desc
     human = dataclasses.replace(InstallerConfig(), **HUMAN_AIM)
     if name == "demonstrator":
         return judge.expert_pilot(Installer.make(env, human)), {"aim": HUMAN_AIM}

@@ -25,6 +25,7 @@ from iil_jax import checkpoint, evaluate, train, video
 from iil_jax import config as config_lib
 from iil_jax.agents import AGENTS
 from iil_jax.envs import ACTION_DIM, scene, viewer
+from iil_jax.installer import judge
 from iil_jax.installer.predicates import HAZARDS
 from iil_jax.training import evaluator, loop, phases
 
@@ -177,6 +178,40 @@ def test_a_sweep_evaluates_every_seed_or_the_one_asked_for(runs, tmp_path):
     assert abs(depth(first) - depth(second)) > 1e-2  # the two seeds act differently
     assert depth(chosen) == pytest.approx(depth(second), abs=1e-3)
     assert chosen["per_episode"]["outcome"] == second["per_episode"]["outcome"]
+
+
+def test_the_predicate_judge_flies_the_seed_of_a_sweep_it_is_told(runs):
+    """experiments/eval_predicates.py's `run:RUN_DIR@K` pilot acts with seed K's agent; a
+    sweep named without K, or a K it does not hold, is refused with the reason."""
+    import importlib.util
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from iil_jax.envs import WindowInsertionEnv
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "eval_predicates.py"
+    spec = importlib.util.spec_from_file_location("eval_predicates", path)
+    eval_predicates = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(eval_predicates)
+    cfg, sweep = runs["config"], runs["sweep"]
+    env = WindowInsertionEnv(cfg.env)  # built, never stepped: the pilot reads its obs mode
+    for name, reason in ((f"run:{sweep}", "@K, K from 0 to 1"), (f"run:{sweep}@2", "holds 2")):
+        with pytest.raises(SystemExit, match=reason):
+            eval_predicates.make_pilot(name, env)
+    spec = env.observation_spec()
+    state = SimpleNamespace(obs={k: jnp.ones((2, *sh), dt) for k, (sh, dt) in spec.items()})
+    key = jax.random.key(0)
+
+    def first_action(pilot):
+        return np.asarray(pilot.act(pilot.init(key, state), state, key)[0])
+
+    _, agent, seeds, _ = evaluate.restore_source(sweep)
+    horizon = cfg.agent.horizon
+    own = [first_action(judge.agent_pilot(loop.seed_slice(agent, i, 2), horizon)) for i in (0, 1)]
+    assert np.abs(own[0] - own[1]).max() > 1e-3  # the two seeds act differently
+    pilot, desc = eval_predicates.make_pilot(f"run:{sweep}@1", env)
+    assert desc["seed"] == seeds[1] == 4
+    np.testing.assert_allclose(first_action(pilot), own[1], atol=1e-6)
 
 
 def test_unusable_checkpoints_and_arguments_exit_2_with_the_reason(runs, tmp_path, capsys):
