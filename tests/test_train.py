@@ -313,6 +313,8 @@ def test_a_warp_sweep_runs_every_phase_with_the_seeds_worlds_in_one_batch(tmp_pa
     assert {r["seed"] for r in rows if r["stage"] == "final"} == {0, 1}
     losses = [r["critic/loss"] for r in rows if "critic/loss" in r]
     assert len(losses) >= 4 and np.isfinite(losses).all()  # 2 online epochs of 2 seeds
+    limits = [r["env/solver_iteration_limit"] for r in rows if r["stage"] == "online"]
+    assert len(limits) >= 4 and all(0.0 <= v <= 1.0 for v in limits)  # logged per epoch
     state, _ = loop.compile_phases(cfg, 2).init(loop.seed_keys((0, 1)))  # compiled already
     data = state.collector.share.env.data
     n = cfg.env.num_envs

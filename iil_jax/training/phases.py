@@ -306,8 +306,11 @@ def collect_epoch(
             "diverged": ss.env.info["diverged"],
             **out["metrics"],
         }
-        if "env/render_full" in ss.env.metrics:  # pixels: 1 where culling could not apply
-            rec["env/render_full"] = ss.env.metrics["env/render_full"]
+        # per-step rates some worlds report: pixels' 1 where culling could not apply, Warp's
+        # 1 where Newton stopped at its iteration limit; each logged as its epoch mean
+        for k in ("env/render_full", "env/solver_iteration_limit"):
+            if k in ss.env.metrics:
+                rec[k] = ss.env.metrics[k]
         return (buf, ss, queue), rec
 
     def maybe(carry, x):
