@@ -315,7 +315,9 @@ def test_a_warp_sweep_runs_every_phase_with_the_seeds_worlds_in_one_batch(tmp_pa
     assert len(losses) >= 4 and np.isfinite(losses).all()  # 2 online epochs of 2 seeds
     limits = [r["env/solver_iteration_limit"] for r in rows if r["stage"] == "online"]
     assert len(limits) >= 4 and all(0.0 <= v <= 1.0 for v in limits)  # logged per epoch
-    state, _ = loop.compile_phases(cfg, 2).init(loop.seed_keys((0, 1)))  # compiled already
+    # shapes only: run, Stage I would still be computing at exit, where tearing down JAX's CPU
+    # client under it can hang the interpreter
+    state, _ = jax.eval_shape(loop.compile_phases(cfg, 2).init, loop.seed_keys((0, 1)))
     data = state.collector.share.env.data
     n = cfg.env.num_envs
     assert data.qpos.shape[:2] == (2, n)  # per world: seed-major
