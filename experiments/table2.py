@@ -256,6 +256,22 @@ def summarise(runs: list[dict], out: Path) -> dict:
     return table
 
 
+def _ordering(success: dict[str, float]) -> dict | None:
+    """Methods by mean success, here and in the paper, and Kendall's tau between the two
+    rankings (a tie here counts as neither agreeing nor disagreeing); None below 2 methods."""
+    methods = list(success)
+    if len(methods) < 2:
+        return None
+    pairs = [(a, b) for i, a in enumerate(methods) for b in methods[i + 1 :]]
+    sign = lambda x: (x > 0) - (x < 0)
+    agree = sum(sign(success[a] - success[b]) * sign(PAPER[a][1] - PAPER[b][1]) for a, b in pairs)
+    return {
+        "ours": sorted(methods, key=lambda m: -success[m]),
+        "paper": sorted(methods, key=lambda m: -PAPER[m][1]),
+        "kendall_tau": agree / len(pairs),
+    }
+
+
 def _mean_curve(seeds: list[dict], key: str) -> list[tuple[int, float]]:
     """A curve of every seed (`key`: (step, value) pairs), averaged over the seeds at each step
     any of them logged."""
@@ -324,6 +340,16 @@ def write_report(table: dict, out: Path, args) -> str:
             f"{_fmt(_mean([s['final_intervention_rate'] for s in seeds]), '{:.1%}')} | "
             f"{fail_text or 'none'} |"
         )  # fmt: skip
+    ordering = _ordering({m: table[m][best[m]]["success"][0] for m in best})
+    if ordering is not None:
+        name = lambda m: f"`{m}`"
+        lines += [
+            "",
+            f"Ordering at the best settings: {' > '.join(map(name, ordering['ours']))}; the "
+            f"paper's: {' > '.join(map(name, ordering['paper']))}. Kendall's tau between the "
+            f"two rankings: {ordering['kendall_tau']:+.2f} (1: the same order, -1: reversed; "
+            f"{len(ordering['ours'])} methods, seed intervals not taken into account).",
+        ]
     lines += [
         "",
         "## Held-out success at each evaluation",
@@ -380,7 +406,8 @@ def write_report(table: dict, out: Path, args) -> str:
                 )
     text = "\n".join(lines) + "\n"
     (out / "table2.md").write_text(text)
-    (out / "table2.json").write_text(json.dumps({"best": best, "table": table}, indent=1) + "\n")
+    report = {"best": best, "ordering": ordering, "table": table}
+    (out / "table2.json").write_text(json.dumps(report, indent=1) + "\n")
     return text
 
 

@@ -133,6 +133,19 @@ def test_the_table_resumes_where_it_stopped(tmp_path):
     assert "Ours (full)" in text and "BC" in text and "93.3%" in text
 
 
+def test_the_ordering_against_the_papers_is_kendalls_tau_over_method_pairs():
+    paper = {m: v / 100 for m, (_, v) in table2.PAPER.items()}
+    same = table2._ordering(paper)
+    assert same["ours"] == same["paper"] and same["kendall_tau"] == 1.0
+    assert table2._ordering({m: -v for m, v in paper.items()})["kendall_tau"] == -1.0
+    # one pair swapped of 10 (9 agree, 1 disagrees), and a tie that counts as neither
+    swapped = {**paper, "bc": 0.5}  # above "without interventions" (0.367), below HIL-SERL
+    assert table2._ordering(swapped)["kendall_tau"] == pytest.approx(8 / 10)
+    tied = {**paper, "bc": paper["qc_fql_no_interv"]}
+    assert table2._ordering(tied)["kendall_tau"] == pytest.approx(9 / 10)
+    assert table2._ordering({"bc": 0.3}) is None
+
+
 def test_the_committed_table_is_what_the_report_makes_of_its_runs(tmp_path):
     """experiments/table2/ holds the H100 table's run files (no checkpoints) and its report:
     redrawn from those files, the report is the committed one, figure for figure."""
