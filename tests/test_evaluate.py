@@ -29,6 +29,7 @@ from iil_jax.installer import judge
 from iil_jax.installer.predicates import HAZARDS
 from iil_jax.training import evaluator, loop, phases
 
+from . import _experiments
 from .test_train import TINY
 
 EPISODES = 2  # the tiny config's eval_episodes: the program the trainer compiles is the same size
@@ -183,16 +184,11 @@ def test_a_sweep_evaluates_every_seed_or_the_one_asked_for(runs, tmp_path):
 def test_the_predicate_judge_flies_the_seed_of_a_sweep_it_is_told(runs):
     """experiments/eval_predicates.py's `run:RUN_DIR@K` pilot acts with seed K's agent; a
     sweep named without K, or a K it does not hold, is refused with the reason."""
-    import importlib.util
-    from pathlib import Path
     from types import SimpleNamespace
 
     from iil_jax.envs import WindowInsertionEnv
 
-    path = Path(__file__).resolve().parents[1] / "experiments" / "eval_predicates.py"
-    spec = importlib.util.spec_from_file_location("eval_predicates", path)
-    eval_predicates = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(eval_predicates)
+    eval_predicates = _experiments.load("eval_predicates")
     cfg, sweep = runs["config"], runs["sweep"]
     env = WindowInsertionEnv(cfg.env)  # built, never stepped: the pilot reads its obs mode
     for name, reason in ((f"run:{sweep}", "@K, K from 0 to 1"), (f"run:{sweep}@2", "holds 2")):

@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
-_FILE = Path(__file__).resolve().parents[1] / "experiments" / "table2.py"
-_spec = importlib.util.spec_from_file_location("table2", _FILE)
-table2 = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(table2)
+from . import _experiments
+
+table2 = _experiments.load("table2")
+_FILE = Path(table2.__file__)
 
 TINY = [
     "train.num_demos=2",

@@ -221,9 +221,8 @@ def _assert_folded_equal(got, want, atol: float):
         mine = jax.tree.map(lambda g, s=s: g[s], got)
         jax.tree.map(lambda g, w: np.testing.assert_allclose(g, w, atol=atol, rtol=0), mine, ws)
     steps = np.asarray(got[-1])  # [S, T, worlds] step counters: the timed-out world restarted
-    assert steps[:, -1, 0].tolist() == [2] * len(want) and steps[:, -1, 1].tolist() == [3] * len(
-        want
-    )
+    seeds = len(want)
+    assert steps[:, -1, 0].tolist() == [2] * seeds and steps[:, -1, 1].tolist() == [3] * seeds
 
 
 def test_folded_seeds_step_as_each_seed_alone():
