@@ -34,8 +34,8 @@ import jax
 import numpy as np
 import yaml
 
+from iil_jax import checkpoint, evaluate
 from iil_jax import config as config_lib
-from iil_jax import evaluate
 from iil_jax.envs import BatchEnv, EnvConfig, WindowInsertionEnv
 from iil_jax.installer import judge, perception
 from iil_jax.installer import predicates as P
@@ -73,7 +73,7 @@ def make_pilot(name: str, env: WindowInsertionEnv) -> tuple[judge.Pilot, dict]:
             cfg, agent, seeds, _ = evaluate.restore_source(
                 source, seed_index=None if index is None else int(index)
             )
-        except config_lib.ConfigError as e:
+        except (config_lib.ConfigError, checkpoint.CheckpointError) as e:  # missing, corrupt, bad K
             raise SystemExit(f"{name}: {e}") from None
         if index is None and len(seeds) > 1:
             raise SystemExit(f"{name}: a sweep of seeds {seeds}; name one as "

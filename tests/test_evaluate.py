@@ -183,7 +183,7 @@ def test_a_sweep_evaluates_every_seed_or_the_one_asked_for(runs, tmp_path):
 
 def test_the_predicate_judge_flies_the_seed_of_a_sweep_it_is_told(runs):
     """experiments/eval_predicates.py's `run:RUN_DIR@K` pilot acts with seed K's agent; a
-    sweep named without K, or a K it does not hold, is refused with the reason."""
+    sweep named without K, a K it does not hold, or a missing run, is refused with the reason."""
     from types import SimpleNamespace
 
     from iil_jax.envs import WindowInsertionEnv
@@ -191,7 +191,12 @@ def test_the_predicate_judge_flies_the_seed_of_a_sweep_it_is_told(runs):
     eval_predicates = _experiments.load("eval_predicates")
     cfg, sweep = runs["config"], runs["sweep"]
     env = WindowInsertionEnv(cfg.env)  # built, never stepped: the pilot reads its obs mode
-    for name, reason in ((f"run:{sweep}", "@K, K from 0 to 1"), (f"run:{sweep}@2", "holds 2")):
+    cases = (
+        (f"run:{sweep}", "@K, K from 0 to 1"),
+        (f"run:{sweep}@2", "holds 2"),
+        (f"run:{sweep.parent / 'nowhere'}@0", "no checkpoints found"),
+    )
+    for name, reason in cases:
         with pytest.raises(SystemExit, match=reason):
             eval_predicates.make_pilot(name, env)
     spec = env.observation_spec()
