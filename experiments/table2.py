@@ -66,7 +66,18 @@ EXTRA = {
             "agent.discount=0.97",
             "agent.critic_actor_ratio=2",
             "train.interventions_offline=true",
-        )
+        ),
+        # the same, with its exploration noise scaled to the clearance: at its reference target
+        # entropy -|A|/2 the Gaussian's per-dimension std is ~0.15 of the action range, ~3.7 mm
+        # per control step against 1 mm of clearance per side; -2|A| makes it ~0.03 (~0.8 mm).
+        # HIL-SERL sets this scale per task through its action scale.
+        "reference_ent14": (
+            "train.updates_per_epoch=2000",
+            "agent.discount=0.97",
+            "agent.critic_actor_ratio=2",
+            "train.interventions_offline=true",
+            "agent.target_entropy=-14.0",
+        ),
     }
 }
 OFFLINE = {"demos": ()}  # BC: its demonstrations only, one setting
@@ -209,6 +220,10 @@ def read_run(run_dir: Path) -> list[dict]:
             "final_intervention_rate": (
                 float(np.mean([m["installer/intervention_rate"] for m in last])) if last else None
             ),
+            # the paper's Table 2 rates are "computed during training": the training episodes
+            # that ended in the last 3 epochs, seated by the policy alone / with takeovers
+            "train_success_alone": _mean([m.get("train/autonomous_success_rate") for m in last]),
+            "train_success": _mean([m.get("train/success_rate") for m in last]),
             "curve_success": [(s, v) for s, v, _ in evals],
             "curve_intervention": [(m["step"], m["installer/intervention_rate"]) for m in online],
             "curve_intervention_episodes": by_episode,
@@ -287,8 +302,16 @@ def _fmt(x, spec="{:.1f}", none="-"):
 
 
 def _mean(values):
-    values = [v for v in values if v is not None]
+    """The mean of the values given (None and NaN, e.g. an epoch in which no episode ended, left
+    out), or None if none is."""
+    values = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
     return float(np.mean(values)) if values else None
+
+
+def _train_success(seeds: list[dict]) -> str:
+    """ "alone (helped)" training success over seeds, or "-" without training episodes (BC)."""
+    alone, helped = (_mean([s[k] for s in seeds]) for k in ("train_success_alone", "train_success"))
+    return "-" if helped is None else f"{_fmt(alone, '{:.1%}')} ({helped:.1%})"
 
 
 def write_report(table: dict, out: Path, args) -> str:
@@ -302,7 +325,9 @@ def write_report(table: dict, out: Path, args) -> str:
         "with a 95% t-interval. Steps and minutes to 90%: the first evaluation at or above 90%, "
         "mean over the seeds that reached it (n/N). Takeover minutes are simulated time summed "
         "over all worlds; the intervention rate is the share of steps the installer drove, "
-        "mean of the last 3 epochs."
+        "mean of the last 3 epochs. Training success (the paper's Table 2 is \"computed during "
+        'training"): the share of the training episodes ended in the last 3 epochs that the '
+        "policy seated with no takeover, and in brackets with the installer's takeovers helping."
         + (
             f" {args.jobs} runs shared the machine at a time (`--jobs`), so a run's minutes are "
             "not its minutes alone."
@@ -312,8 +337,8 @@ def write_report(table: dict, out: Path, args) -> str:
         "",
         "| method | best setting | seeds | success (95% CI) | paper | after BC | "
         "seeds >= 90% at the end | env steps to 90% | min to 90% | takeover min | "
-        "final interv. rate | failures (all seeds) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "final interv. rate | training success alone (helped) | failures (all seeds) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     best = {}
     for method in [m for m in PAPER if m in table]:
@@ -338,6 +363,7 @@ def write_report(table: dict, out: Path, args) -> str:
             f"{_fmt(_mean([s['min_to_target'] for s in hit]))} | "
             f"{_fmt(_mean([s['takeover_min'] for s in seeds]))} | "
             f"{_fmt(_mean([s['final_intervention_rate'] for s in seeds]), '{:.1%}')} | "
+            f"{_train_success(seeds)} | "
             f"{fail_text or 'none'} |"
         )  # fmt: skip
     ordering = _ordering({m: table[m][best[m]]["success"][0] for m in best})

@@ -161,3 +161,27 @@ def test_the_committed_table_is_what_the_report_makes_of_its_runs(tmp_path):
     assert body(tmp_path / "table2.md") == body(committed / "table2.md")
     assert len(want["table"]) == 5 and want["best"]["qc_fql"] == "utd200"
     assert [s["seed"] for s in want["table"]["qc_fql"]["utd200"]["seeds"]] == [0, 1, 2, 3, 4]
+
+
+def test_training_success_is_the_last_three_epochs_alone_and_helped(tmp_path):
+    """The paper's Table 2 rates are computed during training: the report gives the last 3
+    epochs' training success, seated alone and with takeovers; an epoch in which no episode
+    ended (NaN) is left out, and BC, which has no training episodes, shows none."""
+    rows = [
+        {"seed": 0, "stage": "after_bc", "step": 0, "eval/success_rate": 0.5, "time/elapsed_s": 1.0}
+    ]
+    alone = [0.1, 0.2, float("nan"), 0.6]
+    for i, a in enumerate(alone):
+        rows.append({"seed": 0, "stage": "online", "step": 10 * (i + 1), "time/elapsed_s": 1.0,
+                     "installer/intervention_rate": 0.1, "train/autonomous_success_rate": a,
+                     "train/success_rate": 0.9})  # fmt: skip
+    (tmp_path / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    final = {"seeds": [0], "per_seed": [{"eval/success_rate": 0.7, "eval/episodes": 4}]}
+    (tmp_path / "final_eval.json").write_text(json.dumps(final))
+    (tmp_path / "config.yaml").write_text("env:\n  control_dt: 0.1\n")
+    (seed,) = table2.read_run(tmp_path)
+    assert seed["train_success_alone"] == pytest.approx(0.4)  # (0.2 + 0.6) / 2
+    assert seed["train_success"] == pytest.approx(0.9)
+    assert table2._train_success([seed]) == "40.0% (90.0%)"
+    bc = {"train_success_alone": None, "train_success": None}
+    assert table2._train_success([bc]) == "-"
