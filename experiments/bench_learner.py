@@ -10,7 +10,8 @@ further calls with ``block_until_ready``. Two modes:
 
 With ``--pixels N`` the observation is the pixel mode's (two uint8 NxN cameras and the 18-D
 proprio) through the paper-sized ResNet-10 encoder with random crops, and ``--encoder-dtype``
-compares the backbone's compute dtypes (float32, bfloat16) in one process.
+compares the backbone's compute dtypes (float32, bfloat16) in one process; ``--unroll-flow``
+compares QC-FQL's looped and unrolled Euler teacher in one process the same way.
 
 Usage::
 
@@ -18,11 +19,13 @@ Usage::
     python experiments/bench_learner.py --batch 1024 --iters 500 --agents qc_fql
     python experiments/bench_learner.py --pixels 128 --agents qc_fql --modes replay \
         --encoder-dtype float32,bfloat16 --iters 20 --capacity 20000
+    python experiments/bench_learner.py --agents qc_fql --unroll-flow false,true --iters 500
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import statistics
 import time
@@ -52,6 +55,9 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--pixels", type=int, default=0, help="camera side N (0: state obs)")
     parser.add_argument(
         "--encoder-dtype", default="float32", help="pixels: comma list of backbone dtypes"
+    )
+    parser.add_argument(
+        "--unroll-flow", default="default", help="qc_fql: comma list of default, false, true"
     )
     parser.add_argument("--augment-pad", type=int, default=4, help="pixels: random-crop pad")
     parser.add_argument("--seed", type=int, default=0)
@@ -93,7 +99,12 @@ def random_buffer(key: jax.Array, args: argparse.Namespace) -> replay.ReplayBuff
     return jax.jit(replay.insert_sequence)(buffer, history)
 
 
-def make_agent(name: str, key: jax.Array, example_obs: Any, args: argparse.Namespace, dtype: str):
+UNROLL = {"default": None, "false": False, "true": True}  # QCFQLConfig.unroll_flow
+
+
+def make_agent(
+    name: str, key: jax.Array, example_obs: Any, args: argparse.Namespace, dtype: str, unroll: str
+):
     """Agent with the default (paper-sized) networks and its chunk length."""
     common = {
         "batch_size": args.batch,
@@ -101,7 +112,7 @@ def make_agent(name: str, key: jax.Array, example_obs: Any, args: argparse.Names
         "augment_pad": args.augment_pad,
     }
     if name == "qc_fql":
-        config = QCFQLConfig(horizon=args.horizon, **common)
+        config = QCFQLConfig(horizon=args.horizon, unroll_flow=UNROLL[unroll], **common)
         return QCFQLAgent.create(key, example_obs, args.act_dim, config), args.horizon
     if name == "sac":
         return SACAgent.create(key, example_obs, args.act_dim, SACConfig(**common)), 1
@@ -160,12 +171,15 @@ def main() -> None:
         f"{args.iters} updates per scan | {args.repeats} timed repeats"
     )
     dtypes = args.encoder_dtype.split(",") if args.pixels else ["float32"]
+    unrolls = args.unroll_flow.split(",")
+    if bad := [u for u in unrolls if u not in UNROLL]:
+        raise SystemExit(f"--unroll-flow: {bad[0]!r} is not one of {', '.join(UNROLL)}")
     key_buffer, key_agent, key_run = jax.random.split(jax.random.key(args.seed), 3)
     buffer = random_buffer(key_buffer, args)
     example_obs = jax.tree.map(lambda x: x[:1], random_obs(key_buffer, (1,), args))
     header = (
-        f"{'agent':<8} {'h':>3} {'mode':<8} {'dtype':<9} {'updates/s':>10} {'ms/update':>10} "
-        f"{'warmup s':>9}"
+        f"{'agent':<8} {'h':>3} {'mode':<8} {'dtype':<9} {'unroll':<7} {'updates/s':>10} "
+        f"{'ms/update':>10} {'warmup s':>9}"
     )
     print(header)
     print("-" * len(header))
@@ -174,20 +188,21 @@ def main() -> None:
         for mode in args.modes.split(","):
             if mode not in ("learner", "replay"):
                 raise ValueError(f"unknown mode {mode!r}; valid: learner, replay")
-            for dtype in dtypes:
-                agent, horizon = make_agent(name, key_agent, example_obs, args, dtype)
+            for dtype, unroll in itertools.product(dtypes, unrolls if name == "qc_fql" else ["-"]):
+                agent, horizon = make_agent(name, key_agent, example_obs, args, dtype, unroll)
                 run = build_run(mode, horizon, args)
                 warmup, times = time_calls(run, agent, buffer, key_run, args.repeats)
                 per_call = statistics.median(times)
                 rate = args.iters / per_call
                 print(
-                    f"{name:<8} {horizon:>3} {mode:<8} {dtype:<9} {rate:>10.1f} "
+                    f"{name:<8} {horizon:>3} {mode:<8} {dtype:<9} {unroll:<7} {rate:>10.1f} "
                     f"{1e3 * per_call / args.iters:>10.2f} {warmup:>9.1f}"
                 )
                 rows.append(
                     {"agent": name, "horizon": horizon, "mode": mode, "encoder_dtype": dtype,
-                     "updates_per_s": rate, "ms_per_update": 1e3 * per_call / args.iters,
-                     "warmup_s": warmup, "call_s": times}
+                     "unroll_flow": unroll, "updates_per_s": rate,
+                     "ms_per_update": 1e3 * per_call / args.iters, "warmup_s": warmup,
+                     "call_s": times}
                 )  # fmt: skip
     if args.out:
         meta = {"device": f"{device.platform} {device.device_kind}", "jax": jax.__version__}

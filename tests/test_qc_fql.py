@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -87,10 +89,12 @@ def test_chunked_target_matches_python_loop(buffer_and_history):
     assert bool(jnp.all(jnp.isfinite(target)))
 
 
-def test_euler_sampler_matches_python_loop(buffer_and_history):
+@pytest.mark.parametrize("unroll", [False, True])  # True: the accelerators' default
+def test_euler_sampler_matches_python_loop(buffer_and_history, unroll):
     buffer, _ = buffer_and_history
     batch = sample(buffer, jax.random.key(0), 8, 3)
-    agent = QCFQLAgent.create(jax.random.key(1), batch["observations"], ACT_DIM, tiny_config())
+    config = dataclasses.replace(tiny_config(), unroll_flow=unroll)
+    agent = QCFQLAgent.create(jax.random.key(1), batch["observations"], ACT_DIM, config)
     noise = 2.0 * jax.random.normal(jax.random.key(2), (8, agent.chunk_dim))
     out = jax.jit(agent.euler_sample)(agent.params["flow"], batch["observations"], noise)
     x, steps = np.asarray(noise), agent.config.flow_steps

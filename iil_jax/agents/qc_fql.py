@@ -51,6 +51,9 @@ class QCFQLConfig:
 
     horizon: int = 10  # h: chunk length; paper uses 10 (1.0 s at 10 Hz); 1 = "Flow (1-step TD)"
     flow_steps: int = 10  # Euler steps of the teacher sampler (FQL / QC use 10)
+    # Unroll the Euler loop of the update's teacher sample; None: on accelerators only. On an
+    # H100 unrolled updates ran 1.13-1.15x as fast; on 2 CPU cores 0.93-0.98x (no gain).
+    unroll_flow: bool | None = None
     actor_hidden_dims: tuple[int, ...] = (512, 512, 512, 512)  # teacher and student MLPs
     critic_hidden_dims: tuple[int, ...] = (512, 512, 512, 512)  # each critic head
     activation: str = "gelu"  # FQL's MLP activation
@@ -175,13 +178,15 @@ class QCFQLAgent(ActorCritic):
     def integrate(self, flow_params: Params, features: jax.Array, noise: jax.Array) -> jax.Array:
         """:meth:`euler_sample` from precomputed observation features ``[N, F]``."""
         net, steps, variables = self.flow_net, self.config.flow_steps, {"params": flow_params}
+        unroll = self.config.unroll_flow
+        unroll = jax.default_backend() != "cpu" if unroll is None else unroll
 
         def body(i: jax.Array, x: jax.Array) -> jax.Array:
             t = jnp.full((x.shape[0], 1), i.astype(jnp.float32) / steps)
             v = net.apply(variables, features, x, t, method=FlowField.velocity)
             return x + v / steps
 
-        return jnp.clip(jax.lax.fori_loop(0, steps, body, noise), -1.0, 1.0)
+        return jnp.clip(jax.lax.fori_loop(0, steps, body, noise, unroll=unroll), -1.0, 1.0)
 
     def sample_actions(self, obs: Any, key: jax.Array) -> jax.Array:
         """Student chunk ``clip(mu(s, z))``, ``z ~ N(0, I)``: obs ``[N, ...]`` -> ``[N, D]``."""
