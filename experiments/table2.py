@@ -227,6 +227,8 @@ def read_run(run_dir: Path) -> list[dict]:
             "curve_success": [(s, v) for s, v, _ in evals],
             "curve_intervention": [(m["step"], m["installer/intervention_rate"]) for m in online],
             "curve_intervention_episodes": by_episode,
+            "curve_train_alone": [(m["step"], r) for m in online  # epochs with ended episodes
+                                  if _finite(r := m.get("train/autonomous_success_rate"))],
         })  # fmt: skip
     return out
 
@@ -301,10 +303,14 @@ def _fmt(x, spec="{:.1f}", none="-"):
     return none if x is None or (isinstance(x, float) and math.isnan(x)) else spec.format(x)
 
 
+def _finite(v) -> bool:
+    """A logged number, not None or NaN (e.g. a rate in an epoch in which no episode ended)."""
+    return v is not None and not (isinstance(v, float) and math.isnan(v))
+
+
 def _mean(values):
-    """The mean of the values given (None and NaN, e.g. an epoch in which no episode ended, left
-    out), or None if none is."""
-    values = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    """The mean of the values that are :func:`_finite`, or None if none is."""
+    values = [v for v in values if _finite(v)]
     return float(np.mean(values)) if values else None
 
 
@@ -392,8 +398,8 @@ def write_report(table: dict, out: Path, args) -> str:
         "## Intervention rate, two ways",
         "",
         "Each online method's best setting, mean over its seeds: the share of steps the installer "
-        "drove in each epoch (Fig. 3, middle), and in the episodes that ended in each epoch "
-        "(Fig. 3, right; in the first epochs every world is in its first seconds, so the first "
+        "drove in each epoch (Fig. 3c), and in the episodes that ended in each epoch "
+        "(Fig. 3d; in the first epochs every world is in its first seconds, so the first "
         "measure starts low). First epoch with a value, the peak, and the mean of the last 3.",
         "",
         "| method | setting | per epoch: first / peak / last 3 | ended episodes: first / peak "
@@ -438,14 +444,15 @@ def write_report(table: dict, out: Path, args) -> str:
 
 
 def plot(table: dict, out: Path) -> Path:
-    """fig3.png: held-out success and intervention rate against env steps, mean and band
-    (min to max over seeds) of each method's best setting."""
+    """fig3.png: held-out success, training success with no takeover and the intervention rate
+    (two ways) against env steps, mean and band (min to max over seeds) of each method's best
+    setting."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax_s, ax_i, ax_e) = plt.subplots(1, 3, figsize=(16, 4))
+    fig, ((ax_s, ax_t), (ax_i, ax_e)) = plt.subplots(2, 2, figsize=(13, 8))
     flat = []  # (axis, mean, low, high, colour, label): one point only, e.g. BC's demos
     for i, method in enumerate(m for m in PAPER if m in table):
         colour = f"C{i}"  # one colour per method on every panel
@@ -453,11 +460,12 @@ def plot(table: dict, out: Path) -> Path:
         label = f"{PAPER[method][0]} ({setting})"
         panels = (
             (ax_s, "curve_success"),
+            (ax_t, "curve_train_alone"),
             (ax_i, "curve_intervention"),
             (ax_e, "curve_intervention_episodes"),
         )
         for ax, key in panels:
-            curves = [np.asarray(s[key], float) for s in cell["seeds"] if len(s[key])]
+            curves = [np.asarray(s[key], float) for s in cell["seeds"] if len(s.get(key, []))]
             if not curves:
                 continue
             grid = np.unique(np.concatenate([c[:, 0] for c in curves]))
@@ -470,14 +478,16 @@ def plot(table: dict, out: Path) -> Path:
     for ax, mean, low, high, colour, label in flat:  # drawn across the others' steps
         ax.axhline(mean, color=colour, linestyle="--", label=f"{label}, no Stage III")
         ax.axhspan(low, high, color=colour, alpha=0.1)
-    ax_s.set(xlabel="env steps (Stage III)", ylabel="held-out success", ylim=(-0.02, 1.02))
-    ax_i.set(xlabel="env steps (Stage III)", ylabel="intervention rate (share of steps)")
-    ax_e.set(
-        xlabel="env steps (Stage III)", ylabel="share of steps driven, episodes ended per epoch"
+    titles = (
+        (ax_s, "(a) held-out success, policy alone", "success", (-0.02, 1.02)),
+        (ax_t, "(b) training episodes seated with no takeover", "share per epoch", (-0.02, 1.02)),
+        (ax_i, "(c) intervention rate: steps the installer drove", "share per epoch", None),
+        (ax_e, "(d) the same over the episodes ended in each epoch", "share per epoch", None),
     )
-    ax_s.legend(fontsize=8)
-    for ax in (ax_s, ax_i, ax_e):
+    for ax, title, ylabel, ylim in titles:
+        ax.set(title=title, xlabel="env steps (Stage III)", ylabel=ylabel, ylim=ylim)
         ax.grid(alpha=0.3)
+    ax_s.legend(fontsize=8)
     fig.tight_layout()
     path = out / "fig3.png"
     fig.savefig(path, dpi=120)
