@@ -59,25 +59,20 @@ SWEEP = {
     "utd200": ("train.updates_per_epoch=200",),
     "utd2000": ("train.updates_per_epoch=2000",),
 }
+_HIL_SERL_REFERENCE = (
+    "train.updates_per_epoch=2000",
+    "agent.discount=0.97",
+    "agent.critic_actor_ratio=2",
+    "train.interventions_offline=true",
+)
 EXTRA = {
     "hil_serl": {
-        "reference": (
-            "train.updates_per_epoch=2000",
-            "agent.discount=0.97",
-            "agent.critic_actor_ratio=2",
-            "train.interventions_offline=true",
-        ),
+        "reference": _HIL_SERL_REFERENCE,
         # the same, with its exploration noise scaled to the clearance: at its reference target
         # entropy -|A|/2 the Gaussian's per-dimension std is ~0.15 of the action range, ~3.7 mm
         # per control step against 1 mm of clearance per side; -2|A| makes it ~0.03 (~0.8 mm).
-        # HIL-SERL sets this scale per task through its action scale.
-        "reference_ent14": (
-            "train.updates_per_epoch=2000",
-            "agent.discount=0.97",
-            "agent.critic_actor_ratio=2",
-            "train.interventions_offline=true",
-            "agent.target_entropy=-14.0",
-        ),
+        # Measured on an H100 (RESULTS.md): 0.2% held out against 68.9%, its critic overshooting.
+        "reference_ent14": (*_HIL_SERL_REFERENCE, "agent.target_entropy=-14.0"),
     }
 }
 OFFLINE = {"demos": ()}  # BC: its demonstrations only, one setting
@@ -299,13 +294,13 @@ def _mean_curve(seeds: list[dict], key: str) -> list[tuple[int, float]]:
     return [(step, float(np.mean(v))) for step, v in sorted(at.items())]
 
 
-def _fmt(x, spec="{:.1f}", none="-"):
-    return none if x is None or (isinstance(x, float) and math.isnan(x)) else spec.format(x)
-
-
 def _finite(v) -> bool:
     """A logged number, not None or NaN (e.g. a rate in an epoch in which no episode ended)."""
     return v is not None and not (isinstance(v, float) and math.isnan(v))
+
+
+def _fmt(x, spec="{:.1f}", none="-"):
+    return spec.format(x) if _finite(x) else none
 
 
 def _mean(values):
@@ -465,7 +460,7 @@ def plot(table: dict, out: Path) -> Path:
             (ax_e, "curve_intervention_episodes"),
         )
         for ax, key in panels:
-            curves = [np.asarray(s[key], float) for s in cell["seeds"] if len(s.get(key, []))]
+            curves = [np.asarray(s[key], float) for s in cell["seeds"] if len(s[key])]
             if not curves:
                 continue
             grid = np.unique(np.concatenate([c[:, 0] for c in curves]))
