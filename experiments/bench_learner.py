@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -164,7 +165,10 @@ def time_calls(
 def main() -> None:
     args = parse_args()
     device = jax.devices()[0]
+    # XLA_FLAGS (e.g. command buffers) change the compiled update: record them with the rates
+    xla_flags = os.environ.get("XLA_FLAGS", "")
     print(f"device: {device.platform} {device.device_kind} | jax {jax.__version__}")
+    print(f"XLA_FLAGS: {xla_flags or '(none)'}")
     obs_desc = f"pixels 2x{args.pixels}x{args.pixels}" if args.pixels else f"obs {args.obs_dim}"
     print(
         f"batch {args.batch} | {obs_desc} | act dim {args.act_dim} | "
@@ -205,7 +209,8 @@ def main() -> None:
                      "call_s": times}
                 )  # fmt: skip
     if args.out:
-        meta = {"device": f"{device.platform} {device.device_kind}", "jax": jax.__version__}
+        meta = {"device": f"{device.platform} {device.device_kind}", "jax": jax.__version__,
+                "xla_flags": xla_flags}  # fmt: skip
         with open(args.out, "w") as f:
             json.dump({**meta, "args": vars(args), "rows": rows}, f, indent=1)
 

@@ -67,7 +67,8 @@ class QCFQLConfig:
     discount: float = 0.99  # gamma: used for the chunk return and for gamma^h; the only one
     tau: float = 0.005  # Polyak rate of the target critic
     # Distillation weight alpha (eq. 1, on a per-dimension mean squared error as in FQL).
-    # QC uses 100 for h = 5 on OGBench; TODO tune for h = 10 on the window task.
+    # QC uses 100 for h = 5 on OGBench. Not tuned for h = 10 here: Table 2's sweep varies the
+    # updates per epoch only (experiments/table2.py), and the full method seats 99.5% at 100.
     alpha: float = 100.0
     normalize_q_loss: bool = False  # scale -Q by stop_grad(1 / mean|Q|) (FQL option)
     augment_pad: int = 4  # pixels only: pad-and-random-crop shift (DrQ / HIL-SERL); 0 = off
