@@ -30,6 +30,7 @@ stop the others.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import os
@@ -186,6 +187,7 @@ def read_run(run_dir: Path) -> list[dict]:
     lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines() if x]
     final = json.loads((run_dir / "final_eval.json").read_text())
     dt = yaml.safe_load((run_dir / "config.yaml").read_text())["env"]["control_dt"]
+    card = _card(final.get("machine", {}).get("device"))
     out = []
     for seed, ev in zip(final["seeds"], final["per_seed"], strict=True):
         mine = [m for m in lines if m.get("seed") == seed]
@@ -200,6 +202,7 @@ def read_run(run_dir: Path) -> list[dict]:
         by_episode = [(m["step"], r) for m in online if (r := _episode_rate(m, dt)) is not None]
         out.append({
             "seed": seed,
+            "card": card,
             "success": ev["eval/success_rate"],
             "after_bc": next(
                 (m["eval/success_rate"] for m in mine
@@ -207,6 +210,8 @@ def read_run(run_dir: Path) -> list[dict]:
             "episodes": ev["eval/episodes"],
             "failures": {k[len("eval/failure/"):]: v for k, v in ev.items()
                          if k.startswith("eval/failure/")},
+            "hazards": {k[len("eval/hazard_episodes/"):]: v for k, v in ev.items()
+                        if k.startswith("eval/hazard_episodes/")},
             "env_steps": max((m["step"] for m in mine), default=0),
             "wall_min": max((m.get("time/elapsed_s", 0.0) for m in mine), default=0.0) / 60,
             "steps_to_target": reached[0][0] if reached else None,
@@ -226,6 +231,18 @@ def read_run(run_dir: Path) -> list[dict]:
                                   if _finite(r := m.get("train/autonomous_success_rate"))],
         })  # fmt: skip
     return out
+
+
+def _card(device: str | None) -> str:
+    """ "H100" from "gpu NVIDIA H100 80GB HBM3", "cpu" from "cpu cpu"; "?" for a run that
+    predates the trainer's record of its machine."""
+    if not device:
+        return "?"
+    platform, _, kind = device.partition(" ")
+    if platform == "cpu":
+        return "cpu"
+    words = kind.replace("NVIDIA", "").split()
+    return words[0] if words else platform
 
 
 def _episode_rate(row: dict, control_dt: float) -> float | None:
@@ -284,6 +301,14 @@ def _ordering(success: dict[str, float]) -> dict | None:
     }
 
 
+def _ranked(methods: list[str], score: dict[str, float]) -> str:
+    """ "`a` > `b` = `c`": methods in order, a tie (equal score) written as one."""
+    text = f"`{methods[0]}`"
+    for prev, m in itertools.pairwise(methods):
+        text += f" {'=' if score[m] == score[prev] else '>'} `{m}`"
+    return text
+
+
 def _mean_curve(seeds: list[dict], key: str) -> list[tuple[int, float]]:
     """A curve of every seed (`key`: (step, value) pairs), averaged over the seeds at each step
     any of them logged."""
@@ -315,6 +340,16 @@ def _train_success(seeds: list[dict]) -> str:
     return "-" if helped is None else f"{_fmt(alone, '{:.1%}')} ({helped:.1%})"
 
 
+def _hazards(seeds: list[dict]) -> str:
+    """ "w% / f%": the held-out episodes of all seeds with an excess-wedge step and with an
+    excess-force step (a run logs them whether or not the episode seats)."""
+    episodes = sum(s["episodes"] for s in seeds)
+    share = lambda k: sum(s["hazards"].get(k, 0) for s in seeds) / max(episodes, 1)
+    if not all("excess_wedge" in s["hazards"] for s in seeds):
+        return "-"
+    return f"{share('excess_wedge'):.1%} / {share('excess_force'):.1%}"
+
+
 def write_report(table: dict, out: Path, args) -> str:
     """table2.md (best setting per method, then every run), table2.json; returns the markdown."""
     lines = [
@@ -324,11 +359,15 @@ def write_report(table: dict, out: Path, args) -> str:
         f"impl={args.impl}, Stage III budget {args.env_steps:,} env steps per run "
         "(BC: demonstrations only). Success is held-out, final evaluation; mean over seeds "
         "with a 95% t-interval. Steps and minutes to 90%: the first evaluation at or above 90%, "
-        "mean over the seeds that reached it (n/N). Takeover minutes are simulated time summed "
+        "mean over the seeds that reached it (n/N); minutes compare only between runs on "
+        "one card (the device each run recorded). Takeover minutes are simulated time summed "
         "over all worlds; the intervention rate is the share of steps the installer drove, "
         "mean of the last 3 epochs. Training success (the paper's Table 2 is \"computed during "
         'training"): the share of the training episodes ended in the last 3 epochs that the '
-        "policy seated with no takeover, and in brackets with the installer's takeovers helping."
+        "policy seated with no takeover, and in brackets with the installer's takeovers helping. "
+        "Held-out hazards: the share of held-out episodes, seated or not, with a step of the "
+        "installer's excess-wedge hazard (a loaded panel tilted inside the opening) and of its "
+        "excess-force hazard (a buck surface pushed too hard; `installer.hazards`)."
         + (
             f" {args.jobs} runs shared the machine at a time (`--jobs`), so a run's minutes are "
             "not its minutes alone."
@@ -336,10 +375,11 @@ def write_report(table: dict, out: Path, args) -> str:
             else ""
         ),
         "",
-        "| method | best setting | seeds | success (95% CI) | paper | after BC | "
+        "| method | best setting | card | seeds | success (95% CI) | paper | after BC | "
         "seeds >= 90% at the end | env steps to 90% | min to 90% | takeover min | "
-        "final interv. rate | training success alone (helped) | failures (all seeds) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "final interv. rate | training success alone (helped) | held-out hazards: wedge / "
+        "force | failures (all seeds) |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     best = {}
     for method in [m for m in PAPER if m in table]:
@@ -356,7 +396,8 @@ def write_report(table: dict, out: Path, args) -> str:
         fail_text = ", ".join(f"{k} {v}" for k, v in ranked if v)
         steps = _fmt(_mean([s["steps_to_target"] for s in hit]), "{:,.0f}")
         lines.append(
-            f"| {PAPER[method][0]} (`{method}`) | {setting} | {len(seeds)} | "
+            f"| {PAPER[method][0]} (`{method}`) | {setting} | "
+            f"{', '.join(sorted({s['card'] for s in seeds}))} | {len(seeds)} | "
             f"{100 * mean:.1f}% ({100 * lo:.1f}-{100 * hi:.1f}) | {PAPER[method][1]:.1f}% | "
             f"{_fmt(_mean([s['after_bc'] for s in seeds]), '{:.1%}')} | "
             f"{sum(s['success'] >= TARGET for s in seeds)}/{len(seeds)} | "
@@ -364,16 +405,17 @@ def write_report(table: dict, out: Path, args) -> str:
             f"{_fmt(_mean([s['min_to_target'] for s in hit]))} | "
             f"{_fmt(_mean([s['takeover_min'] for s in seeds]))} | "
             f"{_fmt(_mean([s['final_intervention_rate'] for s in seeds]), '{:.1%}')} | "
-            f"{_train_success(seeds)} | "
+            f"{_train_success(seeds)} | {_hazards(seeds)} | "
             f"{fail_text or 'none'} |"
         )  # fmt: skip
-    ordering = _ordering({m: table[m][best[m]]["success"][0] for m in best})
+    means = {m: table[m][best[m]]["success"][0] for m in best}
+    ordering = _ordering(means)
     if ordering is not None:
-        name = lambda m: f"`{m}`"
         lines += [
             "",
-            f"Ordering at the best settings: {' > '.join(map(name, ordering['ours']))}; the "
-            f"paper's: {' > '.join(map(name, ordering['paper']))}. Kendall's tau between the "
+            f"Ordering at the best settings: {_ranked(ordering['ours'], means)}; the "
+            f"paper's: {_ranked(ordering['paper'], {m: PAPER[m][1] for m in PAPER})}. "
+            "Kendall's tau between the "
             f"two rankings: {ordering['kendall_tau']:+.2f} (1: the same order, -1: reversed; "
             f"{len(ordering['ours'])} methods, seed intervals not taken into account).",
         ]
@@ -420,8 +462,8 @@ def write_report(table: dict, out: Path, args) -> str:
         "",
         "## Every run",
         "",
-        "| method | setting | overrides | seed | success | env steps | wall min | run |",
-        "|---|---|---|---:|---:|---:|---:|---|",
+        "| method | setting | overrides | seed | success | env steps | card | wall min | run |",
+        "|---|---|---|---:|---:|---:|---|---:|---|",
     ]
     for method, settings in table.items():
         for setting, cell in settings.items():
@@ -429,7 +471,7 @@ def write_report(table: dict, out: Path, args) -> str:
                 sets = " ".join(cell["overrides"]) or "-"
                 lines.append(
                     f"| {method} | {setting} | {sets} | {s['seed']} | {100 * s['success']:.1f}% | "
-                    f"{s['env_steps']:,} | {s['wall_min']:.1f} | {s['run']} |"
+                    f"{s['env_steps']:,} | {s['card']} | {s['wall_min']:.1f} | {s['run']} |"
                 )
     text = "\n".join(lines) + "\n"
     (out / "table2.md").write_text(text)

@@ -23,8 +23,10 @@ the run directory must be on a file system every host sees.
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import importlib.util
 import json
+import platform
 import sys
 import time
 from pathlib import Path
@@ -122,6 +124,26 @@ def physics_line(impl: str) -> str:
     return f"{line} (install .[warp] and use an NVIDIA GPU for impl=warp)"
 
 
+# the packages a run's numbers depend on (distribution names), recorded with its final evaluation
+STACK = ("jax", "jaxlib", "flax", "optax", "mujoco", "mujoco-mjx", "warp-lang")
+
+
+def machine() -> dict[str, str | None]:
+    """What a run ran on: its first device and the versions of `STACK` (None: not installed),
+    so that a figure read from the run's files can name its card and its software."""
+    device = jax.devices()[0]
+    record: dict[str, str | None] = {
+        "device": f"{device.platform} {device.device_kind}",
+        "python": platform.python_version(),
+    }
+    for name in STACK:
+        try:
+            record[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            record[name] = None
+    return record
+
+
 def main(argv: list[str] | None = None) -> int:
     t_start = time.perf_counter()
     p = parser()
@@ -215,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_RESUME
     if not primary:
         return 0
-    summary = {"seeds": list(seeds), "per_seed": finals}
+    summary = {"seeds": list(seeds), "per_seed": finals, "machine": machine()}
     if len(finals) > 1:
         rates = np.array([f["eval/success_rate"] for f in finals])
         summary["eval/success_rate_mean"] = float(rates.mean())

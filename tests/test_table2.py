@@ -185,3 +185,32 @@ def test_training_success_is_the_last_three_epochs_alone_and_helped(tmp_path):
     assert table2._train_success([seed]) == "40.0% (90.0%)"
     bc = {"train_success_alone": None, "train_success": None}
     assert table2._train_success([bc]) == "-"
+
+
+def test_each_run_names_the_card_it_recorded(tmp_path):
+    """Minutes compare only on one card: the report reads each run's device from its final
+    evaluation (the trainer's `machine` record); a run without one is shown as unknown."""
+    assert table2._card("gpu NVIDIA H100 80GB HBM3") == "H100"
+    assert table2._card("gpu NVIDIA H200") == "H200"
+    assert table2._card("cpu cpu") == "cpu"
+    assert table2._card(None) == "?"
+    rows = [
+        {"seed": 0, "stage": "final", "step": 0, "eval/success_rate": 1.0, "time/elapsed_s": 1.0}
+    ]
+    (tmp_path / "metrics.jsonl").write_text(json.dumps(rows[0]) + "\n")
+    (tmp_path / "config.yaml").write_text("env:\n  control_dt: 0.1\n")
+    final = {"seeds": [0], "per_seed": [{"eval/success_rate": 1.0, "eval/episodes": 4}]}
+    (tmp_path / "final_eval.json").write_text(json.dumps(final))
+    assert table2.read_run(tmp_path)[0]["card"] == "?"
+    final["machine"] = {"device": "gpu NVIDIA H200", "jax": "0.11.2"}
+    (tmp_path / "final_eval.json").write_text(json.dumps(final))
+    assert table2.read_run(tmp_path)[0]["card"] == "H200"
+
+
+def test_held_out_hazards_are_shares_of_every_seeds_episodes():
+    seeds = [
+        {"episodes": 256, "hazards": {"excess_wedge": 2, "excess_force": 0, "suction_lost": 0}},
+        {"episodes": 256, "hazards": {"excess_wedge": 10, "excess_force": 4, "suction_lost": 0}},
+    ]
+    assert table2._hazards(seeds) == "2.3% / 0.8%"  # 12 and 4 of 512
+    assert table2._hazards([{"episodes": 256, "hazards": {}}]) == "-"  # a run without the count

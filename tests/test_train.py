@@ -365,6 +365,10 @@ def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method
     assert_rows_finite(rows)
     final = json.loads((run_dir / "final_eval.json").read_text())
     assert 0.0 <= final["eval/success_rate"] <= 1.0
+    # the run names its card and software, so a figure read from its files can too
+    assert final["machine"]["device"] == f"cpu {jax.devices()[0].device_kind}"
+    assert final["machine"]["jax"] == jax.__version__
+    assert final["machine"]["mujoco-mjx"] is not None
     assert (
         sum(final[f"eval/failure/{m}"] for m in evaluator.FAILURE_MODES)
         + round(final["eval/success_rate"] * final["eval/episodes"])
@@ -386,6 +390,16 @@ def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method
     assert any(k.startswith("installer/") for k in online_rows[-1])
     if config_lib.METHODS[method]["interventions"] is False:
         assert all(r["installer/intervention_rate"] == 0 for r in online_rows)
+
+
+def test_a_run_records_its_card_and_software():
+    """final_eval.json carries `train.machine()`: a figure read from a run's files names the
+    device and the versions it was measured with (the tiny end-to-end runs check the file)."""
+    record = train.machine()
+    assert record["device"] == f"cpu {jax.devices()[0].device_kind}"
+    assert record["jax"] == jax.__version__ and record["python"].startswith("3.")
+    assert set(train.STACK) <= set(record)
+    assert record["mujoco-mjx"] is not None  # a core dependency; warp-lang may be absent
 
 
 def test_stage_two_lasts_warmup_steps_rounded_to_whole_control_steps():
