@@ -51,6 +51,9 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--obs-dim", type=int, default=40, help="state observation size")
     parser.add_argument("--act-dim", type=int, default=7, help="action size")
     parser.add_argument("--horizon", type=int, default=10, help="QC-FQL chunk length h")
+    parser.add_argument(
+        "--flow-steps", type=int, default=10, help="QC-FQL Euler steps of the teacher sample"
+    )
     parser.add_argument("--num-envs", type=int, default=16, help="lockstep envs in the buffer")
     parser.add_argument("--capacity", type=int, default=100_000, help="buffer transitions")
     parser.add_argument("--pixels", type=int, default=0, help="camera side N (0: state obs)")
@@ -113,7 +116,9 @@ def make_agent(
         "augment_pad": args.augment_pad,
     }
     if name == "qc_fql":
-        config = QCFQLConfig(horizon=args.horizon, unroll_flow=UNROLL[unroll], **common)
+        config = QCFQLConfig(
+            horizon=args.horizon, flow_steps=args.flow_steps, unroll_flow=UNROLL[unroll], **common
+        )
         return QCFQLAgent.create(key, example_obs, args.act_dim, config), args.horizon
     if name == "sac":
         return SACAgent.create(key, example_obs, args.act_dim, SACConfig(**common)), 1
@@ -171,7 +176,8 @@ def main() -> None:
     print(f"XLA_FLAGS: {xla_flags or '(none)'}")
     obs_desc = f"pixels 2x{args.pixels}x{args.pixels}" if args.pixels else f"obs {args.obs_dim}"
     print(
-        f"batch {args.batch} | {obs_desc} | act dim {args.act_dim} | "
+        f"batch {args.batch} | {obs_desc} | act dim {args.act_dim} | h {args.horizon} | "
+        f"{args.flow_steps} Euler steps | "
         f"{args.iters} updates per scan | {args.repeats} timed repeats"
     )
     dtypes = args.encoder_dtype.split(",") if args.pixels else ["float32"]
