@@ -52,7 +52,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from iil_jax import checkpoint, video
+from iil_jax import checkpoint, outputs, video
 from iil_jax import config as config_lib
 from iil_jax.training import phases
 from iil_jax.training.evaluator import Condition, make_evaluate, seed_report
@@ -313,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
         home = checkpoint.checkpoint_root(args.source).parent
     out = Path(args.out) if args.out else home / f"eval_{time.strftime('%Y%m%d-%H%M%S')}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1))
+    out.write_text(json.dumps({**result, "machine": outputs.machine()}, indent=1))
     print_report(result)
     print(f"wrote {out}")
     return 0

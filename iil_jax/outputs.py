@@ -1,5 +1,5 @@
-"""Run outputs: a live progress line, metrics.jsonl + metrics.csv, PNG training curves and
-(optionally) TensorBoard event files.
+"""Run outputs: a live progress line, metrics.jsonl + metrics.csv, PNG training curves,
+(optionally) TensorBoard event files, and the record of the machine a result came from.
 
 Metric names are namespaced (`train/`, `eval/`, `critic/`, `actor/`, `installer/`, `env/`,
 `time/`); every row also carries `step` (environment steps, all worlds) and `stage`.
@@ -9,14 +9,37 @@ from __future__ import annotations
 
 import collections
 import csv
+import importlib.metadata
 import json
 import math
 import os
+import platform
 import time
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
+
+# the packages a result depends on (distribution names), recorded with it by `machine`
+STACK = ("jax", "jaxlib", "flax", "optax", "mujoco", "mujoco-mjx", "warp-lang")
+
+
+def machine() -> dict[str, str | None]:
+    """What a result ran on: the first device and the versions of `STACK` (None: not
+    installed), so that a figure read from a run's or an evaluation's files names its card and
+    its software."""
+    device = jax.devices()[0]
+    record: dict[str, str | None] = {
+        "device": f"{device.platform} {device.device_kind}",
+        "python": platform.python_version(),
+    }
+    for name in STACK:
+        try:
+            record[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            record[name] = None
+    return record
 
 
 def _scalar(v: Any) -> float | int | str:

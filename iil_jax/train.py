@@ -23,10 +23,8 @@ the run directory must be on a file system every host sees.
 from __future__ import annotations
 
 import argparse
-import importlib.metadata
 import importlib.util
 import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -37,7 +35,7 @@ import yaml
 
 from iil_jax import checkpoint, resources, sharding
 from iil_jax import config as config_lib
-from iil_jax.outputs import RunLogger
+from iil_jax.outputs import RunLogger, machine
 from iil_jax.training import loop
 
 DEFAULT_CONFIG = resources.config_path("default")  # packaged: found from any directory
@@ -122,26 +120,6 @@ def physics_line(impl: str) -> str:
     if warp_loads:
         return f"{line} (impl=warp needs an NVIDIA GPU)"
     return f"{line} (install .[warp] and use an NVIDIA GPU for impl=warp)"
-
-
-# the packages a run's numbers depend on (distribution names), recorded with its final evaluation
-STACK = ("jax", "jaxlib", "flax", "optax", "mujoco", "mujoco-mjx", "warp-lang")
-
-
-def machine() -> dict[str, str | None]:
-    """What a run ran on: its first device and the versions of `STACK` (None: not installed),
-    so that a figure read from the run's files can name its card and its software."""
-    device = jax.devices()[0]
-    record: dict[str, str | None] = {
-        "device": f"{device.platform} {device.device_kind}",
-        "python": platform.python_version(),
-    }
-    for name in STACK:
-        try:
-            record[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            record[name] = None
-    return record
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -106,6 +106,7 @@ def test_cli_writes_the_report_as_json(runs, tmp_path, capsys):
     r = json.loads(out.read_text())
     assert r["episodes"] == EPISODES and r["seeds"] == [0] and r["checkpoint_step"] == 0
     assert r["condition"] == {"randomised": list(evaluator.PIN_FIELDS)}
+    assert r["machine"]["device"].startswith("cpu")  # the card the report was measured on
     (s,) = r["per_seed"]
     assert s["episodes"] == EPISODES
     assert s["successes"] + sum(s["failures"].values()) == EPISODES

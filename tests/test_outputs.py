@@ -7,11 +7,12 @@ import math
 import struct
 import types
 
+import jax
 import numpy as np
 import pytest
 
 from iil_jax import config as config_lib
-from iil_jax import train
+from iil_jax import outputs, train
 from iil_jax.outputs import RunLogger
 
 needs_tb = pytest.mark.skipif(
@@ -144,3 +145,14 @@ def test_tensorboard_without_tensorboardx_is_rejected_naming_the_key(monkeypatch
     assert config_lib.load_config(
         train.DEFAULT_CONFIG, ["train.tensorboard=true"]
     ).train.tensorboard
+
+
+def test_a_result_records_its_card_and_software():
+    """`machine()` goes into a run's final_eval.json and an evaluation's report: a figure read
+    from those files names the device and the versions it was measured with (the tiny
+    end-to-end runs and the evaluation CLI test check the files)."""
+    record = outputs.machine()
+    assert record["device"] == f"cpu {jax.devices()[0].device_kind}"
+    assert record["jax"] == jax.__version__ and record["python"].startswith("3.")
+    assert set(outputs.STACK) <= set(record)
+    assert record["mujoco-mjx"] is not None  # a core dependency; warp-lang may be absent

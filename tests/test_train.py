@@ -392,16 +392,6 @@ def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method
         assert all(r["installer/intervention_rate"] == 0 for r in online_rows)
 
 
-def test_a_run_records_its_card_and_software():
-    """final_eval.json carries `train.machine()`: a figure read from a run's files names the
-    device and the versions it was measured with (the tiny end-to-end runs check the file)."""
-    record = train.machine()
-    assert record["device"] == f"cpu {jax.devices()[0].device_kind}"
-    assert record["jax"] == jax.__version__ and record["python"].startswith("3.")
-    assert set(train.STACK) <= set(record)
-    assert record["mujoco-mjx"] is not None  # a core dependency; warp-lang may be absent
-
-
 def test_stage_two_lasts_warmup_steps_rounded_to_whole_control_steps():
     def of(num_envs, warmup_steps, steps_per_epoch=20):
         cfg = config_lib.load_config(
