@@ -11,7 +11,10 @@ further calls with ``block_until_ready``. Two modes:
 With ``--pixels N`` the observation is the pixel mode's (two uint8 NxN cameras and the 18-D
 proprio) through the paper-sized ResNet-10 encoder with random crops, and ``--encoder-dtype``
 compares the backbone's compute dtypes (float32, bfloat16) in one process; ``--unroll-flow``
-compares QC-FQL's looped and unrolled Euler teacher in one process the same way.
+compares QC-FQL's looped and unrolled Euler teacher in one process the same way. XLA reads
+``XLA_FLAGS`` once per process, so ``--xla-flags`` runs each flag set (``;``-separated) in a
+fresh process of this script, the sets alternated ``--rounds`` times, into one JSON; a set
+that XLA rejects is reported and the others still run.
 
 Usage::
 
@@ -20,6 +23,8 @@ Usage::
     python experiments/bench_learner.py --pixels 128 --agents qc_fql --modes replay \
         --encoder-dtype float32,bfloat16 --iters 20 --capacity 20000
     python experiments/bench_learner.py --agents qc_fql --unroll-flow false,true --iters 500
+    python experiments/bench_learner.py --agents qc_fql --modes learner --iters 500 --rounds 2 \
+        --xla-flags "default;--xla_gpu_enable_command_buffer=" --out flags.json
 """
 
 from __future__ import annotations
@@ -29,8 +34,12 @@ import itertools
 import json
 import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -65,8 +74,58 @@ def parse_args() -> argparse.Namespace:
     )
     parser.add_argument("--augment-pad", type=int, default=4, help="pixels: random-crop pad")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--xla-flags",
+        default=None,
+        help='XLA_FLAGS sets separated by ";", each in a fresh process ("default": as inherited)',
+    )
+    parser.add_argument("--rounds", type=int, default=1, help="--xla-flags: runs of every set")
     parser.add_argument("--out", default=None, help="write results as JSON here")
     return parser.parse_args()
+
+
+def _child_argv(argv: list[str]) -> list[str]:
+    """This script's arguments without the options the flag comparison handles itself."""
+    own, out, skip = ("--xla-flags", "--rounds", "--out"), [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg in own:
+            skip = True
+        elif not arg.startswith(tuple(f"{o}=" for o in own)):
+            out.append(arg)
+    return out
+
+
+def compare_flags(args: argparse.Namespace) -> None:
+    """Every ``--xla-flags`` set in its own process, the sets alternated ``--rounds`` times;
+    prints each child's table and writes every row, tagged with its flags and round."""
+    sets = [s.strip() for s in args.xla_flags.split(";") if s.strip()]
+    base = [sys.executable, __file__, *_child_argv(sys.argv[1:])]
+    rows, failed, meta = [], [], {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for rnd, (i, flags) in itertools.product(range(args.rounds), enumerate(sets)):
+            env = dict(os.environ)
+            if flags != "default":
+                env["XLA_FLAGS"] = flags
+            out = Path(tmp) / f"{rnd}_{i}.json"
+            print(f"== round {rnd}, XLA_FLAGS set {i}: {flags}", flush=True)
+            proc = subprocess.run(
+                [*base, "--out", str(out)], env=env, capture_output=True, text=True
+            )
+            print(proc.stdout, end="", flush=True)
+            if proc.returncode:
+                error = proc.stderr.strip().splitlines()[-3:]
+                print(f"failed (status {proc.returncode}): {' | '.join(error)}", flush=True)
+                failed.append({"xla_flags": flags, "round": rnd, "status": proc.returncode,
+                               "error": error})  # fmt: skip
+                continue
+            result = json.loads(out.read_text())
+            meta = {"device": result["device"], "jax": result["jax"]}
+            rows += [{**r, "xla_flags": result["xla_flags"], "round": rnd} for r in result["rows"]]
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({**meta, "args": vars(args), "rows": rows, "failed": failed}, f, indent=1)
 
 
 def random_obs(key: jax.Array, shape: tuple[int, ...], args: argparse.Namespace) -> dict:
@@ -169,6 +228,9 @@ def time_calls(
 
 def main() -> None:
     args = parse_args()
+    if args.xla_flags is not None:
+        compare_flags(args)
+        return
     device = jax.devices()[0]
     # XLA_FLAGS (e.g. command buffers) change the compiled update: record them with the rates
     xla_flags = os.environ.get("XLA_FLAGS", "")
