@@ -72,6 +72,9 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument(
         "--unroll-flow", default="default", help="qc_fql: comma list of default, false, true"
     )
+    parser.add_argument(
+        "--mlp-dtype", default="float32", help="qc_fql: compute dtype of the MLPs' hidden layers"
+    )
     parser.add_argument("--augment-pad", type=int, default=4, help="pixels: random-crop pad")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
@@ -176,8 +179,9 @@ def make_agent(
     }
     if name == "qc_fql":
         config = QCFQLConfig(
-            horizon=args.horizon, flow_steps=args.flow_steps, unroll_flow=UNROLL[unroll], **common
-        )
+            horizon=args.horizon, flow_steps=args.flow_steps, unroll_flow=UNROLL[unroll],
+            mlp_dtype=args.mlp_dtype, **common,
+        )  # fmt: skip
         return QCFQLAgent.create(key, example_obs, args.act_dim, config), args.horizon
     if name == "sac":
         return SACAgent.create(key, example_obs, args.act_dim, SACConfig(**common)), 1
@@ -239,7 +243,7 @@ def main() -> None:
     obs_desc = f"pixels 2x{args.pixels}x{args.pixels}" if args.pixels else f"obs {args.obs_dim}"
     print(
         f"batch {args.batch} | {obs_desc} | act dim {args.act_dim} | h {args.horizon} | "
-        f"{args.flow_steps} Euler steps | "
+        f"{args.flow_steps} Euler steps | MLPs in {args.mlp_dtype} | "
         f"{args.iters} updates per scan | {args.repeats} timed repeats"
     )
     dtypes = args.encoder_dtype.split(",") if args.pixels else ["float32"]

@@ -281,17 +281,22 @@ def load_exported(out_dir: str | Path, module_name: str = "exported_policy") -> 
 
 
 def float32_compute(agent: Any) -> Any:
-    """The same agent with its pixel backbone computing in float32, as the export does.
+    """The same agent with its pixel backbone and MLPs computing in float32, as the export does.
 
-    A bfloat16 backbone (``encoder.dtype``) is a training-speed choice over float32 parameters;
-    the exported policy computes in float32, so parity is checked against this agent."""
+    A bfloat16 backbone (``encoder.dtype``) or bfloat16 MLPs (``mlp_dtype``, QC-FQL) are a
+    training-speed choice over float32 parameters; the exported policy computes in float32, so
+    parity is checked against this agent."""
     if isinstance(agent, FlowBCAgent):
         return agent.replace(policy=float32_compute(agent.policy))
-    enc = agent.config.encoder
-    if enc.dtype == "float32":
+    config = agent.config
+    changes = {}
+    if config.encoder.dtype != "float32":
+        changes["encoder"] = dataclasses.replace(config.encoder, dtype="float32")
+    if getattr(config, "mlp_dtype", "float32") != "float32":
+        changes["mlp_dtype"] = "float32"
+    if not changes:
         return agent
-    encoder = dataclasses.replace(enc, dtype="float32")
-    return agent.replace(config=dataclasses.replace(agent.config, encoder=encoder))
+    return agent.replace(config=dataclasses.replace(config, **changes))
 
 
 def _verify(out_dir: Path, agent: Any, spec: dict[str, Any], obs_spec: ObsSpec) -> dict[str, float]:

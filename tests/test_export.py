@@ -180,6 +180,22 @@ def test_bfloat16_trained_agent_exports_its_float32_policy(qc_pixels, tmp_path):
     assert 0 < max_diff(student, bf16_actions) < 0.1
 
 
+def test_bfloat16_mlp_agent_exports_its_float32_policy(qc_state, tmp_path):
+    """bf16 MLPs (`mlp_dtype`) are a training choice too: the export computes in float32 and
+    matches the agent evaluated in float32, and the bf16 agent only roughly."""
+    cfg, agent, _ = qc_state
+    agent_cfg = dataclasses.replace(agent.config, mlp_dtype="bfloat16")
+    agent16 = agent.replace(config=agent_cfg)
+    out = export.export_agent(dataclasses.replace(cfg, agent=agent_cfg), agent16, tmp_path)
+    policy = export.load_exported(out, "exported_mlp_bf16")
+    obs, obs_t = obs_pair(STATE_SPEC, batch=4)
+    key = jax.random.key(7)
+    with torch.no_grad():
+        student = policy(obs_t, jax_noise(key, (4, agent.chunk_dim)))
+    assert max_diff(student, jax.jit(agent.sample_actions)(obs, key)) < TOL
+    assert 0 < max_diff(student, jax.jit(agent16.sample_actions)(obs, key)) < 0.1
+
+
 def test_sac_actor_matches_jax_deterministic_and_sampled(sac_state):
     _, agent, out = sac_state
     policy = export.load_exported(out)

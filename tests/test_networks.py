@@ -106,6 +106,22 @@ def test_bfloat16_backbone_keeps_float32_params_and_tracks_float32():
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
 
 
+def test_bfloat16_mlp_keeps_float32_params_and_tracks_float32():
+    """bf16 hidden layers over the same float32 parameters: nearly the same output, in float32,
+    and float32 gradients (LayerNorm and the output layer compute in float32)."""
+    x = jax.random.normal(jax.random.key(0), (16, 12))
+    f32 = nets.MLP((64, 64), 5, layer_norm=True)
+    bf16 = nets.MLP((64, 64), 5, layer_norm=True, dtype="bfloat16")
+    variables = f32.init(jax.random.key(1), x)
+    assert jax.tree.structure(variables) == jax.tree.structure(bf16.init(jax.random.key(1), x))
+    out32, out16 = f32.apply(variables, x), bf16.apply(variables, x)
+    assert out16.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(out16)))
+    np.testing.assert_allclose(out16, out32, atol=0.05 * float(jnp.max(jnp.abs(out32))))
+    assert not np.array_equal(out16, out32)  # the hidden layers did run in bf16
+    grads = jax.grad(lambda v: jnp.sum(bf16.apply(v, x) ** 2))(variables)
+    assert all(g.dtype == jnp.float32 for g in jax.tree.leaves(grads))
+
+
 def test_state_encoder_passes_state_through():
     encoder = nets.ObsEncoder(nets.EncoderConfig())
     obs = {"state": jnp.arange(6.0).reshape(2, 3)}

@@ -44,7 +44,7 @@ def test_config_validation_names_the_field():
     for field, value in [
         ("horizon", 0), ("flow_steps", 0), ("q_agg", "max"), ("discount", 1.5), ("tau", 0.0),
         ("alpha", -1.0), ("num_critics", 0), ("actor_hidden_dims", (0,)), ("activation", "nope"),
-        ("learning_rate", 0.0), ("augment_pad", -1),
+        ("learning_rate", 0.0), ("augment_pad", -1), ("mlp_dtype", "float16"),
     ]:  # fmt: skip
         with pytest.raises(ValueError, match=field):
             tiny_config(**{field: value}).validate()
@@ -156,10 +156,14 @@ def test_stop_gradients_are_exact(buffer_and_history):
     assert not _is_zero(flow_grads["flow"])
 
 
-def test_updates_reduce_losses_and_trace_once(buffer_and_history):
+@pytest.mark.parametrize("mlp_dtype", ["float32", "bfloat16"])
+def test_updates_reduce_losses_and_trace_once(buffer_and_history, mlp_dtype):
+    """Learning, and the same with bf16 MLPs over float32 parameters (a GPU speed option)."""
+    chex.clear_trace_counter()  # the counter is per function, and each case traces its own
     buffer, _ = buffer_and_history
     batch = sample(buffer, jax.random.key(0), 32, 3)
-    agent = QCFQLAgent.create(jax.random.key(1), batch["observations"], ACT_DIM, tiny_config())
+    config = tiny_config(mlp_dtype=mlp_dtype)
+    agent = QCFQLAgent.create(jax.random.key(1), batch["observations"], ACT_DIM, config)
 
     @jax.jit
     @chex.assert_max_traces(n=1)
@@ -181,6 +185,7 @@ def test_updates_reduce_losses_and_trace_once(buffer_and_history):
     # The student climbs the critic: Q of its own chunks ends above Q of the data chunks.
     assert history["actor/q_mean"][-20:].mean() > history["critic/q_mean"][-20:].mean()
     assert int(agent.step) == 300
+    assert all(p.dtype == jnp.float32 for p in jax.tree.leaves(agent.params))
     actions = agent.sample_actions(batch["observations"], jax.random.key(2))
     assert actions.shape == (32, 3 * ACT_DIM) and float(jnp.max(jnp.abs(actions))) <= 1.0
 

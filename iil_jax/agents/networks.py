@@ -42,6 +42,9 @@ def get_activation(name: str) -> Callable[[jax.Array], jax.Array]:
     return ACTIVATIONS[name]
 
 
+COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
 class MLP(nn.Module):
     """Dense -> [LayerNorm] -> activation per hidden layer, then an optional linear output.
 
@@ -55,18 +58,22 @@ class MLP(nn.Module):
     out_dim: int | None = None
     activation: str = "gelu"
     layer_norm: bool = False
+    # Compute dtype of the hidden layers (a name in COMPUTE_DTYPES). Parameters, LayerNorm and
+    # the output layer stay float32, so "bfloat16" changes speed, not checkpoints or exports.
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         act = get_activation(self.activation)
+        compute = COMPUTE_DTYPES[self.dtype]
         for width in self.hidden_dims:
-            x = nn.Dense(width, kernel_init=default_init())(x)
+            x = nn.Dense(width, kernel_init=default_init(), dtype=compute)(x)
             if self.layer_norm:
-                x = nn.LayerNorm()(x)
+                x = nn.LayerNorm(dtype=jnp.float32)(x)
             x = act(x)
         if self.out_dim is not None:
-            x = nn.Dense(self.out_dim, kernel_init=default_init())(x)
-        return x
+            x = nn.Dense(self.out_dim, kernel_init=default_init(), dtype=jnp.float32)(x)
+        return x.astype(jnp.float32)
 
 
 def ensemblize(module_cls: type[nn.Module], num: int, in_axes: Any = None) -> type[nn.Module]:
@@ -89,9 +96,6 @@ def ensemblize(module_cls: type[nn.Module], num: int, in_axes: Any = None) -> ty
 # ----------------------------------------------------------------------------------------------
 # Pixel encoder
 # ----------------------------------------------------------------------------------------------
-
-
-COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -287,10 +291,13 @@ class FlowField(nn.Module):
     activation: str = "gelu"
     layer_norm: bool = False
     encoder: EncoderConfig = dataclasses.field(default_factory=EncoderConfig)
+    mlp_dtype: str = "float32"
 
     def setup(self) -> None:
         self.obs_encoder = ObsEncoder(self.encoder)
-        self.mlp = MLP(self.hidden_dims, self.action_dim, self.activation, self.layer_norm)
+        self.mlp = MLP(
+            self.hidden_dims, self.action_dim, self.activation, self.layer_norm, self.mlp_dtype
+        )
 
     def encode(self, obs: Mapping[str, jax.Array]) -> jax.Array:
         """Observation features, computed once per Euler integration rather than per step."""
@@ -311,11 +318,14 @@ class OneStepPolicy(nn.Module):
     activation: str = "gelu"
     layer_norm: bool = False
     encoder: EncoderConfig = dataclasses.field(default_factory=EncoderConfig)
+    mlp_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: Mapping[str, jax.Array], z: jax.Array) -> jax.Array:
         features = ObsEncoder(self.encoder, name="obs_encoder")(obs)
-        mlp = MLP(self.hidden_dims, self.action_dim, self.activation, self.layer_norm)
+        mlp = MLP(
+            self.hidden_dims, self.action_dim, self.activation, self.layer_norm, self.mlp_dtype
+        )
         return mlp(jnp.concatenate([features, z], axis=-1))
 
 
@@ -323,10 +333,12 @@ class _QHead(nn.Module):
     hidden_dims: Sequence[int]
     activation: str
     layer_norm: bool
+    mlp_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, inputs: jax.Array) -> jax.Array:
-        return MLP(self.hidden_dims, 1, self.activation, self.layer_norm)(inputs)[..., 0]
+        mlp = MLP(self.hidden_dims, 1, self.activation, self.layer_norm, self.mlp_dtype)
+        return mlp(inputs)[..., 0]
 
 
 class Critic(nn.Module):
@@ -342,11 +354,12 @@ class Critic(nn.Module):
     activation: str = "gelu"
     layer_norm: bool = True
     encoder: EncoderConfig = dataclasses.field(default_factory=EncoderConfig)
+    mlp_dtype: str = "float32"
 
     def setup(self) -> None:
         self.obs_encoder = ObsEncoder(self.encoder)
         self.ensemble = ensemblize(_QHead, self.num_qs)(
-            self.hidden_dims, self.activation, self.layer_norm
+            self.hidden_dims, self.activation, self.layer_norm, self.mlp_dtype
         )
 
     def encode(self, obs: Mapping[str, jax.Array]) -> jax.Array:

@@ -27,6 +27,7 @@ from flax import struct
 
 from iil_jax.agents.base import ActorCritic
 from iil_jax.agents.networks import (
+    COMPUTE_DTYPES,
     Critic,
     EncoderConfig,
     FlowField,
@@ -59,6 +60,10 @@ class QCFQLConfig:
     activation: str = "gelu"  # FQL's MLP activation
     actor_layer_norm: bool = False  # FQL leaves actor MLPs un-normalised
     critic_layer_norm: bool = True  # LayerNorm critics avoid Q divergence under high UTD
+    # Compute dtype of the MLPs' hidden layers, over float32 parameters (LayerNorm and output
+    # layers stay float32; checkpoints and exports unchanged). "bfloat16" is meant for GPUs'
+    # tensor cores (its speed there is not yet measured); on 2 CPU cores it halved the rate.
+    mlp_dtype: str = "float32"
     num_critics: int = 2  # critic ensemble size
     q_agg: str = "mean"  # target aggregation over the ensemble: "mean" (QC/FQL) or "min"
     learning_rate: float = 3e-4  # Adam, shared by all three networks
@@ -90,6 +95,10 @@ class QCFQLConfig:
             raise ValueError(f"num_critics must be >= 1, got {self.num_critics}")
         if self.q_agg not in ("mean", "min"):
             raise ValueError(f"q_agg must be 'mean' or 'min', got {self.q_agg!r}")
+        if self.mlp_dtype not in COMPUTE_DTYPES:
+            raise ValueError(
+                f"mlp_dtype must be one of {sorted(COMPUTE_DTYPES)}, got {self.mlp_dtype!r}"
+            )
         check_positive("learning_rate", self.learning_rate)
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
@@ -124,22 +133,25 @@ class QCFQLAgent(ActorCritic):
     def flow_net(self) -> FlowField:
         c = self.config
         return FlowField(
-            self.chunk_dim, c.actor_hidden_dims, c.activation, c.actor_layer_norm, c.encoder
-        )
+            self.chunk_dim, c.actor_hidden_dims, c.activation, c.actor_layer_norm, c.encoder,
+            c.mlp_dtype,
+        )  # fmt: skip
 
     @property
     def actor_net(self) -> OneStepPolicy:
         c = self.config
         return OneStepPolicy(
-            self.chunk_dim, c.actor_hidden_dims, c.activation, c.actor_layer_norm, c.encoder
-        )
+            self.chunk_dim, c.actor_hidden_dims, c.activation, c.actor_layer_norm, c.encoder,
+            c.mlp_dtype,
+        )  # fmt: skip
 
     @property
     def critic_net(self) -> Critic:
         c = self.config
         return Critic(
-            c.critic_hidden_dims, c.num_critics, c.activation, c.critic_layer_norm, c.encoder
-        )
+            c.critic_hidden_dims, c.num_critics, c.activation, c.critic_layer_norm, c.encoder,
+            c.mlp_dtype,
+        )  # fmt: skip
 
     @classmethod
     def create(
