@@ -343,10 +343,10 @@ def _train_success(seeds: list[dict]) -> str:
 def _hazards(seeds: list[dict]) -> str:
     """ "w% / f%": the held-out episodes of all seeds with an excess-wedge step and with an
     excess-force step (a run logs them whether or not the episode seats)."""
-    episodes = sum(s["episodes"] for s in seeds)
-    share = lambda k: sum(s["hazards"].get(k, 0) for s in seeds) / max(episodes, 1)
     if not all("excess_wedge" in s["hazards"] for s in seeds):
         return "-"
+    episodes = sum(s["episodes"] for s in seeds)
+    share = lambda k: sum(s["hazards"].get(k, 0) for s in seeds) / max(episodes, 1)
     return f"{share('excess_wedge'):.1%} / {share('excess_force'):.1%}"
 
 
@@ -367,7 +367,7 @@ def write_report(table: dict, out: Path, args) -> str:
         "policy seated with no takeover, and in brackets with the installer's takeovers helping. "
         "Held-out hazards: the share of held-out episodes, seated or not, with a step of the "
         "installer's excess-wedge hazard (a loaded panel tilted inside the opening) and of its "
-        "excess-force hazard (a buck surface pushed too hard; `installer.hazards`)."
+        "excess-force hazard (a buck surface pushed too hard; `iil_jax/installer/predicates.py`)."
         + (
             f" {args.jobs} runs shared the machine at a time (`--jobs`), so a run's minutes are "
             "not its minutes alone."
