@@ -159,25 +159,32 @@ def test_qc_fql_student_and_teacher_match_jax(case, request):
     assert policy.chunk(student).shape == (4, cfg.agent.horizon, ACTION_DIM)
 
 
+def export_bf16(cfg, agent, agent_cfg, out, obs_spec, name):
+    """Exports `agent` trained under the bf16 `agent_cfg`; (policy.json, max |torch - agent in
+    float32|, max |torch - agent in bf16|) for the student on 4 random observations."""
+    agent16 = agent.replace(config=agent_cfg)
+    cfg16 = dataclasses.replace(cfg, agent=agent_cfg)
+    out = export.export_agent(cfg16, agent16, out, obs_spec=obs_spec)
+    policy = export.load_exported(out, name)
+    obs, obs_t = obs_pair(obs_spec or STATE_SPEC, batch=4)
+    key = jax.random.key(7)
+    with torch.no_grad():
+        student = policy(obs_t, jax_noise(key, (4, agent.chunk_dim)))
+    spec = json.loads((out / "policy.json").read_text())
+    to_f32 = max_diff(student, jax.jit(agent.sample_actions)(obs, key))
+    return spec, to_f32, max_diff(student, jax.jit(agent16.sample_actions)(obs, key))
+
+
 def test_bfloat16_trained_agent_exports_its_float32_policy(qc_pixels, tmp_path):
     """A bf16 backbone is a training choice: the export computes in float32 over the same
     weights and matches the agent evaluated in float32, and the bf16 policy only roughly."""
     cfg, agent, _ = qc_pixels
     enc = dataclasses.replace(agent.config.encoder, dtype="bfloat16")
     agent_cfg = dataclasses.replace(agent.config, encoder=enc)
-    agent16 = agent.replace(config=agent_cfg)
-    cfg16 = dataclasses.replace(cfg, agent=agent_cfg)
-    out = export.export_agent(cfg16, agent16, tmp_path, obs_spec=PIXEL_SPEC)
-    spec = json.loads((out / "policy.json").read_text())
+    spec, to_f32, to_bf16 = export_bf16(cfg, agent, agent_cfg, tmp_path, PIXEL_SPEC, "bf16")
     assert spec["trained_backbone_dtype"] == "bfloat16"
-    policy = export.load_exported(out, "exported_bf16")
-    obs, obs_t = obs_pair(PIXEL_SPEC, batch=4)
-    key = jax.random.key(7)
-    with torch.no_grad():
-        student = policy(obs_t, jax_noise(key, (4, agent.chunk_dim)))
-    assert max_diff(student, jax.jit(agent.sample_actions)(obs, key)) < TOL
-    bf16_actions = jax.jit(agent16.sample_actions)(obs, key)
-    assert 0 < max_diff(student, bf16_actions) < 0.1
+    assert to_f32 < TOL
+    assert 0 < to_bf16 < 0.1
 
 
 def test_bfloat16_mlp_agent_exports_its_float32_policy(qc_state, tmp_path):
@@ -185,15 +192,9 @@ def test_bfloat16_mlp_agent_exports_its_float32_policy(qc_state, tmp_path):
     matches the agent evaluated in float32, and the bf16 agent only roughly."""
     cfg, agent, _ = qc_state
     agent_cfg = dataclasses.replace(agent.config, mlp_dtype="bfloat16")
-    agent16 = agent.replace(config=agent_cfg)
-    out = export.export_agent(dataclasses.replace(cfg, agent=agent_cfg), agent16, tmp_path)
-    policy = export.load_exported(out, "exported_mlp_bf16")
-    obs, obs_t = obs_pair(STATE_SPEC, batch=4)
-    key = jax.random.key(7)
-    with torch.no_grad():
-        student = policy(obs_t, jax_noise(key, (4, agent.chunk_dim)))
-    assert max_diff(student, jax.jit(agent.sample_actions)(obs, key)) < TOL
-    assert 0 < max_diff(student, jax.jit(agent16.sample_actions)(obs, key)) < 0.1
+    _, to_f32, to_bf16 = export_bf16(cfg, agent, agent_cfg, tmp_path, None, "mlp_bf16")
+    assert to_f32 < TOL
+    assert 0 < to_bf16 < 0.1
 
 
 def test_sac_actor_matches_jax_deterministic_and_sampled(sac_state):
