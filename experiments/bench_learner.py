@@ -51,7 +51,8 @@ from iil_jax.data import replay
 
 
 def parse_args() -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    # no abbreviations: --xla-flags strips its own options from the argv its children get
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     parser.add_argument("--agents", default="qc_fql,sac", help="comma list: qc_fql, sac")
     parser.add_argument("--modes", default="learner,replay", help="comma list: learner, replay")
     parser.add_argument("--batch", type=int, default=256, help="batch size per update")
