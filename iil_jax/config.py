@@ -296,6 +296,13 @@ def build_config(values: dict[str, Any]) -> Config:
         )
     if "horizon" in method and getattr(cfg.agent, "horizon", None) != method["horizon"]:
         raise ConfigError(f"agent.horizon must be {method['horizon']} for {train.method}")
+    encoder_key = "agent.policy.encoder" if method["agent"] == "flow_bc" else "agent.encoder"
+    encoder = getattr(getattr(cfg.agent, "policy", cfg.agent), "encoder", None)
+    if encoder is not None and encoder.shared and cfg.env.obs_mode != "pixels":
+        raise ConfigError(
+            f"{encoder_key}.shared needs env.obs_mode=pixels: {cfg.env.obs_mode!r} observations "
+            "have no encoder to share"
+        )
     return cfg
 
 

@@ -209,14 +209,16 @@ def _flow_networks(
     networks, state = {}, {}
     if with_student:
         want = jax.eval_shape(agent.actor_net.init, key, example, x)["params"]
-        _check_params("student (params['actor'])", agent.params["actor"], want)
+        student = agent.standalone_params("actor")
+        _check_params("student (params['actor'])", student, want)
         networks["actor"] = {"type": "one_step", **common}
-        state.update(torch_state_dict("actor", agent.params["actor"]))
+        state.update(torch_state_dict("actor", student))
     if with_teacher:
         want = jax.eval_shape(agent.flow_net.init, key, example, x, t)["params"]
-        _check_params("teacher (params['flow'])", agent.params["flow"], want)
+        teacher = agent.standalone_params("flow")
+        _check_params("teacher (params['flow'])", teacher, want)
         networks["teacher"] = {"type": "flow", "flow_steps": c.flow_steps, **common}
-        state.update(torch_state_dict("teacher", agent.params["flow"]))
+        state.update(torch_state_dict("teacher", teacher))
     return networks, state
 
 
@@ -256,8 +258,9 @@ def jax_actions(agent: Any, network: str, obs: Any, noise: jax.Array | None) -> 
         mean, log_std = agent.actor_net.apply({"params": agent.params["actor"]}, obs)
         return jnp.tanh(mean if noise is None else mean + jnp.exp(log_std) * noise)
     if network == "teacher":
-        return agent.euler_sample(agent.params["flow"], obs, noise)
-    return jnp.clip(agent.actor_net.apply({"params": agent.params["actor"]}, obs, noise), -1, 1)
+        return agent.euler_sample(agent.standalone_params("flow"), obs, noise)
+    student = agent.standalone_params("actor")
+    return jnp.clip(agent.actor_net.apply({"params": student}, obs, noise), -1, 1)
 
 
 def random_obs(spec: ObsSpec, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -420,7 +423,8 @@ def export_agent(
         x = jax.ShapeDtypeStruct((1, policy_agent.chunk_dim), jnp.float32)
         want = jax.eval_shape(policy_agent.actor_net.init, jax.random.key(0), example, x)
         want = want["params"]
-    num_seeds = _stacked_seeds(policy_agent.params["actor"], want)
+    acting = policy_agent.params["actor"] if kind == "sac" else policy_agent.standalone_params("actor")
+    num_seeds = _stacked_seeds(acting, want)
     if num_seeds is not None:
         agent = _select_seed(agent, seed_index, num_seeds)
         policy_agent = agent.policy if kind == "flow_bc" else agent

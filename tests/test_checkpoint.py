@@ -227,6 +227,18 @@ def test_policy_round_trip_acts_as_the_saved_agent(policy, tmp_path, monkeypatch
             ["train.method=bc", "agent.policy.actor_hidden_dims=[32,32]", "agent.act_with=student"],
             "policy.params.actor.",
         ),
+        (  # one encoder for the three networks: the student needs it to act
+            [
+                "env.obs_mode=pixels",
+                "agent.encoder.shared=true",
+                "agent.encoder.stem_width=4",
+                "agent.encoder.stage_widths=[4]",
+                "agent.encoder.norm_groups=2",
+                "agent.actor_hidden_dims=[16]",
+                "agent.critic_hidden_dims=[16]",
+            ],
+            ("params.actor.", "params.encoder."),
+        ),
     ],
 )
 def test_every_agent_kind_keeps_what_it_acts_with(overrides, kept, tmp_path):
@@ -239,6 +251,8 @@ def test_every_agent_kind_keeps_what_it_acts_with(overrides, kept, tmp_path):
     saved = ocp.StandardCheckpointer().metadata(d / ckpt.POLICY_AGENT)
     names = list(getattr(getattr(saved, "item_metadata", saved), "tree", saved))
     assert names and all(n.startswith(kept) for n in names), names
+    if isinstance(kept, tuple):  # every part kept is there
+        assert all(any(n.startswith(k) for n in names) for k in kept), names
     _, loaded = ckpt.load_policy(d)
     obs = jax.tree.map(lambda x: jnp.linspace(-1, 1, x.size).reshape(x.shape), example)
     key = jax.random.key(5)

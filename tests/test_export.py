@@ -122,6 +122,19 @@ def qc_pixels(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def qc_pixels_shared(tmp_path_factory):
+    """One encoder for teacher, student and critic: the export carries it in both networks."""
+    encoder = dataclasses.replace(SMALL_ENCODER, shared=True)
+    agent_cfg = QCFQLConfig(
+        horizon=2, actor_hidden_dims=HIDDEN, critic_hidden_dims=(16,), encoder=encoder
+    )
+    cfg, agent = make("qc_fql", agent_cfg, PIXEL_SPEC)
+    out = tmp_path_factory.mktemp("qc_pixels_shared")
+    export.export_agent(cfg, agent, out, teacher=True, obs_spec=PIXEL_SPEC)
+    return cfg, agent, out
+
+
+@pytest.fixture(scope="module")
 def qc_state(tmp_path_factory):
     agent_cfg = QCFQLConfig(horizon=3, actor_hidden_dims=HIDDEN, critic_hidden_dims=(16,))
     cfg, agent = make("qc_fql", agent_cfg, STATE_SPEC)
@@ -138,11 +151,11 @@ def sac_state(tmp_path_factory):
     return cfg, agent, out
 
 
-@pytest.mark.parametrize("case", ["qc_state", "qc_pixels"])
+@pytest.mark.parametrize("case", ["qc_state", "qc_pixels", "qc_pixels_shared"])
 def test_qc_fql_student_and_teacher_match_jax(case, request):
     cfg, agent, out = request.getfixturevalue(case)
     policy = export.load_exported(out)
-    spec = PIXEL_SPEC if case == "qc_pixels" else STATE_SPEC
+    spec = PIXEL_SPEC if case.startswith("qc_pixels") else STATE_SPEC
     obs, obs_t = obs_pair(spec, batch=4)
     key = jax.random.key(7)
     # the noise QCFQLAgent.sample_actions / sample_teacher draw from this key

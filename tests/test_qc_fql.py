@@ -6,6 +6,7 @@ import dataclasses
 
 import chex
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -249,17 +250,16 @@ def test_pretrain_leaves_the_critic_alone(buffer_and_history):
     assert set(info) >= {"actor/flow_loss", "actor/distill_loss", "actor/loss"}
 
 
-@pytest.mark.slow  # ~30 s on 2 CPU cores: three conv encoders to compile, forward and backward
-def test_pixel_observations_update():
-    """Dict pixel observations through the whole update: uint8 cameras from the buffer, random
-    crop, shared-backbone encoders in teacher, student and critic."""
-    num_envs, size = 2, 16
-    encoder = EncoderConfig(
-        stem_width=4, stage_widths=(4,), norm_groups=2, spatial_features=2,
-        bottleneck_dim=8, fusion_dims=(16,),
-    )  # fmt: skip
+TINY_ENCODER = EncoderConfig(
+    stem_width=4, stage_widths=(4,), norm_groups=2, spatial_features=2, bottleneck_dim=8,
+    fusion_dims=(16,),
+)  # fmt: skip
+
+
+def pixel_batch(n: int = 4, horizon: int = 2, size: int = 16):
+    """A chunk batch of uint8 two-camera observations sampled from a filled buffer."""
+    num_envs, steps = 2, 12
     rng = np.random.default_rng(0)
-    steps = 12
     obs = {
         "proprio": rng.normal(size=(steps, num_envs, 18)).astype(np.float32),
         "wrist": rng.integers(0, 256, (steps, num_envs, size, size, 3), dtype=np.uint8),
@@ -277,13 +277,81 @@ def test_pixel_observations_update():
     buffer = replay.insert_sequence(
         replay.init(jax.tree.map(lambda x: x[0], history), num_envs * 16), history
     )
-    batch = jax.jit(replay.sample_chunks, static_argnums=(2, 3, 4))(
-        buffer, jax.random.key(0), 4, 2, 0.99
+    return jax.jit(replay.sample_chunks, static_argnums=(2, 3, 4))(
+        buffer, jax.random.key(0), n, horizon, 0.99
     )
+
+
+def _convolutions(jaxpr) -> int:
+    """Convolutions in a jaxpr, nested calls included: the encoder's work per update."""
+    count = 0
+    for eqn in jaxpr.eqns:
+        count += eqn.primitive.name == "conv_general_dilated"
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            count += _convolutions(sub)
+    return count
+
+
+def test_a_shared_encoder_learns_from_teacher_and_critic_in_fewer_passes():
+    """With `encoder.shared`, one encoder is trained by the flow and TD losses (not by the
+    student's), the update runs under half the convolutions of one encoder per network, and
+    the stand-alone student (what acts and is exported) is the encoder composed with its head."""
+    batch = pixel_batch()
+    shared = tiny_config(
+        horizon=2, flow_steps=2, encoder=dataclasses.replace(TINY_ENCODER, shared=True)
+    )
+    agent = QCFQLAgent.create(jax.random.key(1), batch["observations"], 7, shared)
+    assert set(agent.params) == {"encoder", "flow", "actor", "critic"}
+    assert "obs_encoder" not in agent.params["actor"] and "pixels" in agent.params["encoder"]
+    assert agent.acting_paths == (("params", "actor"), ("params", "encoder"))
+    agent = agent.replace(target_critic=jax.tree.map(lambda x: 1.1 * x, agent.target_critic))
+    key = jax.random.key(2)
+
+    @jax.jit
+    def encoder_grads(params):
+        terms = ("q", "distill", "critic", "flow")
+        grad = lambda t: jax.grad(lambda p: agent.loss_terms(p, batch, key)[0][t])(params)
+        return {t: grad(t)["encoder"] for t in terms}
+
+    grads = encoder_grads(agent.params)
+    assert _is_zero(grads["q"]) and _is_zero(grads["distill"]), "the student reads sg(features)"
+    assert not _is_zero(grads["critic"]) and not _is_zero(grads["flow"])
+
+    own = QCFQLAgent.create(
+        jax.random.key(1),
+        batch["observations"],
+        7,
+        dataclasses.replace(shared, encoder=TINY_ENCODER),
+    )
+    passes = {
+        name: _convolutions(jax.make_jaxpr(lambda a, b: a.update(b))(a, batch).jaxpr)
+        for name, a in (("shared", agent), ("own", own))
+    }
+    # forward and backward: 5 encoder passes and 3 backward ones against 2 and 1
+    assert passes["shared"] < 0.5 * passes["own"], passes
+
+    obs, z = batch["observations"], jax.random.normal(key, (4, agent.chunk_dim))
+    heads = agent.networks(heads=True)[1]
+    features = agent.encoder_net.apply({"params": agent.params["encoder"]}, obs)
+    composed = heads.apply({"params": agent.params["actor"]}, {"features": features}, z)
+    standalone = agent.actor_net.apply({"params": agent.standalone_params("actor")}, obs, z)
+    np.testing.assert_allclose(standalone, composed, rtol=1e-6, atol=1e-6)
+
+    with pytest.raises(ValueError, match=r"encoder\.shared needs pixel"):
+        QCFQLAgent.create(key, {"state": jnp.zeros((2, 5))}, 7, shared)
+
+
+@pytest.mark.slow  # ~30 s on 2 CPU cores: three conv encoders to compile, forward and backward
+@pytest.mark.parametrize("shared", [False, True])
+def test_pixel_observations_update(shared):
+    """Dict pixel observations through the whole update: uint8 cameras from the buffer, random
+    crop, shared-backbone encoders in teacher, student and critic (or one shared encoder)."""
+    batch = pixel_batch()
     assert batch["observations"]["wrist"].dtype == jnp.uint8
+    encoder = dataclasses.replace(TINY_ENCODER, shared=shared)
     config = tiny_config(horizon=2, flow_steps=2, encoder=encoder)
     agent = QCFQLAgent.create(jax.random.key(1), batch["observations"], 7, config)
-    assert "pixels" in agent.params["critic"]["obs_encoder"]
+    assert "pixels" in agent.standalone_params("critic")["obs_encoder"]
 
     @jax.jit
     def update_and_act(agent, batch, key):
@@ -293,3 +361,5 @@ def test_pixel_observations_update():
     agent, info, actions = update_and_act(agent, batch, jax.random.key(2))
     chex.assert_tree_all_finite((agent.params, info))
     assert actions.shape == (4, 14)
+    if shared:
+        assert float(info["encoder/grad_norm"]) > 0

@@ -52,6 +52,7 @@ TINY = [
         ("agent=foo", "agent"),
         ("env.obs_mode=proprio", "env.obs_mode"),
         ("agent.encoder.dtype=float16", "agent.encoder.dtype"),
+        ("agent.encoder.shared=true", "agent.encoder.shared"),  # state obs: nothing to share
     ],
 )
 def test_bad_configs_are_rejected_naming_the_key(override, key):

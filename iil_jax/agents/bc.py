@@ -76,7 +76,8 @@ class FlowBCAgent(struct.PyTreeNode):
     def acting_paths(self) -> tuple[tuple[str, ...], ...]:
         """What `sample_actions` reads: the flow teacher or the one-step student."""
         net = "flow" if self.config.act_with == "teacher" else "actor"
-        return (("policy", "params", net),)
+        encoder = (("policy", "params", "encoder"),) if self.policy.shared else ()
+        return (("policy", "params", net),) + encoder
 
     @classmethod
     def create(

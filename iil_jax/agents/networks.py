@@ -116,6 +116,10 @@ class EncoderConfig:
     # GPU's bf16 tensor cores; parameters, norm statistics and everything after the backbone
     # stay float32 (mixed precision), so checkpoints and exports do not change.
     dtype: str = "float32"
+    # One encoder for all of an agent's networks (QC-FQL on pixels), trained by the teacher's
+    # flow loss and the critic's TD loss, its features read without gradient by the student
+    # (DrQ-v2's scheme). False: each network owns its encoder, as in FQL and QC.
+    shared: bool = False
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first impossible field."""

@@ -31,6 +31,7 @@ from iil_jax.agents.networks import (
     Critic,
     EncoderConfig,
     FlowField,
+    ObsEncoder,
     OneStepPolicy,
     augment_batch,
     check_dims,
@@ -38,12 +39,17 @@ from iil_jax.agents.networks import (
     critic_weight,
     discounted_returns,
     get_activation,
+    has_images,
     masked_mean,
     polyak,
 )
 
 Params = Any
 Batch = Mapping[str, Any]
+
+# With a shared encoder the three networks are heads over its features, passed to them as this
+# one observation key (their own encoders then read it as they read a state vector).
+FEATURES = "features"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,28 +136,63 @@ class QCFQLAgent(ActorCritic):
         return self.config.horizon * self.act_dim
 
     @property
-    def flow_net(self) -> FlowField:
-        c = self.config
-        return FlowField(
-            self.chunk_dim, c.actor_hidden_dims, c.activation, c.actor_layer_norm, c.encoder,
-            c.mlp_dtype,
+    def shared(self) -> bool:
+        """Whether one encoder (``params['encoder']``) feeds teacher, student and critic."""
+        return self.config.encoder.shared
+
+    def networks(self, heads: bool = False) -> tuple[FlowField, OneStepPolicy, Critic]:
+        """Teacher, student and critic. Stand-alone (each reading observations through its own
+        encoder) unless ``heads``: then each reads ``{FEATURES: float[N, F]}``."""
+        c, enc = self.config, self.config.encoder
+        if heads:
+            enc = dataclasses.replace(enc, state_key=FEATURES, shared=False)
+        return (
+            FlowField(
+                self.chunk_dim, c.actor_hidden_dims, c.activation, c.actor_layer_norm, enc,
+                c.mlp_dtype,
+            ),
+            OneStepPolicy(
+                self.chunk_dim, c.actor_hidden_dims, c.activation, c.actor_layer_norm, enc,
+                c.mlp_dtype,
+            ),
+            Critic(
+                c.critic_hidden_dims, c.num_critics, c.activation, c.critic_layer_norm, enc,
+                c.mlp_dtype,
+            ),
         )  # fmt: skip
+
+    @property
+    def flow_net(self) -> FlowField:
+        """The teacher as a stand-alone network (see :meth:`standalone_params`)."""
+        return self.networks()[0]
 
     @property
     def actor_net(self) -> OneStepPolicy:
-        c = self.config
-        return OneStepPolicy(
-            self.chunk_dim, c.actor_hidden_dims, c.activation, c.actor_layer_norm, c.encoder,
-            c.mlp_dtype,
-        )  # fmt: skip
+        """The student as a stand-alone network: what acts and what is exported."""
+        return self.networks()[1]
 
     @property
     def critic_net(self) -> Critic:
-        c = self.config
-        return Critic(
-            c.critic_hidden_dims, c.num_critics, c.activation, c.critic_layer_norm, c.encoder,
-            c.mlp_dtype,
-        )  # fmt: skip
+        return self.networks()[2]
+
+    @property
+    def encoder_net(self) -> ObsEncoder:
+        """The shared encoder: observation -> ``float32[N, F]``."""
+        return ObsEncoder(self.config.encoder)
+
+    @property
+    def acting_paths(self) -> tuple[tuple[str, ...], ...]:
+        """What `sample_actions` reads: the student, and the shared encoder if there is one."""
+        return (("params", "actor"),) + ((("params", "encoder"),) if self.shared else ())
+
+    def standalone_params(self, name: str, params: dict[str, Params] | None = None) -> Params:
+        """Parameters of network ``name`` (``'flow'``, ``'actor'``, ``'critic'``) as its
+        stand-alone form reads them: with a shared encoder, that encoder's parameters sit where
+        the network's own encoder's would, so acting and export are the same either way."""
+        params = self.params if params is None else params
+        if not self.shared:
+            return params[name]
+        return {**params[name], "obs_encoder": params["encoder"]}
 
     @classmethod
     def create(
@@ -164,6 +205,10 @@ class QCFQLAgent(ActorCritic):
         """Initialise parameters from a *batched* example observation (leaves ``[N, ...]``)."""
         config = QCFQLConfig() if config is None else config
         config.validate()
+        if config.encoder.shared and not has_images(example_obs, config.encoder):
+            raise ValueError(
+                "agent.encoder.shared needs pixel observations: a state vector has no encoder"
+            )
         key_flow, key_actor, key_critic, key_agent = jax.random.split(key, 4)
         shell = cls(
             rng=key_agent, params={}, target_critic={}, opt_state={},
@@ -172,11 +217,20 @@ class QCFQLAgent(ActorCritic):
         n = _batch_size(example_obs)
         x = jnp.zeros((n, shell.chunk_dim), jnp.float32)
         t = jnp.zeros((n, 1), jnp.float32)
-        params = {
-            "flow": shell.flow_net.init(key_flow, example_obs, x, t)["params"],
-            "actor": shell.actor_net.init(key_actor, example_obs, x)["params"],
-            "critic": shell.critic_net.init(key_critic, example_obs, x)["params"],
-        }
+        params, inputs = {}, example_obs
+        if config.encoder.shared:
+            key_agent, key_encoder = jax.random.split(key_agent)
+            shell = shell.replace(rng=key_agent)
+            params["encoder"] = shell.encoder_net.init(key_encoder, example_obs)["params"]
+            features = jax.eval_shape(shell.encoder_net.apply, {"params": params["encoder"]},
+                                      example_obs)  # fmt: skip
+            inputs = {FEATURES: jnp.zeros(features.shape, features.dtype)}
+        flow_net, actor_net, critic_net = shell.networks(heads=config.encoder.shared)
+        params.update({
+            "flow": flow_net.init(key_flow, inputs, x, t)["params"],
+            "actor": actor_net.init(key_actor, inputs, x)["params"],
+            "critic": critic_net.init(key_critic, inputs, x)["params"],
+        })  # fmt: skip
         opt_state = {name: shell.tx.init(p) for name, p in params.items()}
         return shell.replace(params=params, target_critic=params["critic"], opt_state=opt_state)
 
@@ -204,28 +258,36 @@ class QCFQLAgent(ActorCritic):
     def sample_actions(self, obs: Any, key: jax.Array) -> jax.Array:
         """Student chunk ``clip(mu(s, z))``, ``z ~ N(0, I)``: obs ``[N, ...]`` -> ``[N, D]``."""
         z = jax.random.normal(key, (_batch_size(obs), self.chunk_dim))
-        return jnp.clip(self.actor_net.apply({"params": self.params["actor"]}, obs, z), -1, 1)
+        params = self.standalone_params("actor")
+        return jnp.clip(self.actor_net.apply({"params": params}, obs, z), -1, 1)
 
     def sample_teacher(self, obs: Any, key: jax.Array) -> jax.Array:
         """Teacher chunk by Euler integration: obs ``[N, ...]`` -> ``[N, D]`` in [-1, 1]."""
         noise = jax.random.normal(key, (_batch_size(obs), self.chunk_dim))
-        return self.euler_sample(self.params["flow"], obs, noise)
+        return self.euler_sample(self.standalone_params("flow"), obs, noise)
 
     # ------------------------------------------------------------------------------ losses
     def critic_target(
-        self, target_critic: Params, batch: Batch, next_actions: jax.Array
+        self,
+        target_critic: Params,
+        batch: Batch,
+        next_actions: jax.Array,
+        next_features: jax.Array | None = None,
     ) -> tuple[jax.Array, jax.Array]:
         """Chunked TD target and per-sample loss weight, both ``[N]``.
 
         ``y = sum_{k<h} gamma^k r_{t+k} valid_k + gamma^h masks[-1] agg_i Qbar_i(s', a')``;
         ``weight = valid[-1] * next_valid`` drops chunks whose episode ends before their last
         step (a success *at* the last step is kept and does not bootstrap; a time-out there
-        bootstraps from the stored final observation).
+        bootstraps from the stored final observation). With a shared encoder the target heads
+        read ``next_features``, its encoding of ``s'`` (DrQ-v2 keeps no target encoder).
         """
         c = self.config
-        next_qs = self.critic_net.apply(
-            {"params": target_critic}, batch["next_observations"], next_actions
-        )
+        if next_features is None:
+            critic, next_in = self.critic_net, batch["next_observations"]
+        else:
+            critic, next_in = self.networks(heads=True)[2], {FEATURES: next_features}
+        next_qs = critic.apply({"params": target_critic}, next_in, next_actions)
         next_q = next_qs.mean(axis=0) if c.q_agg == "mean" else next_qs.min(axis=0)
         bootstrap = batch["masks"][:, -1]
         target = discounted_returns(batch, c.discount) + c.discount**c.horizon * bootstrap * next_q
@@ -240,7 +302,7 @@ class QCFQLAgent(ActorCritic):
         share one encoder pass with the distillation target.
         """
         chunk, net = batch["actions"], self.flow_net
-        if features is None:
+        if features is None:  # a stand-alone teacher
             features = net.apply({"params": flow_params}, batch["observations"], method="encode")
         key_noise, key_time = jax.random.split(key)
         x0 = jax.random.normal(key_noise, chunk.shape)
@@ -275,14 +337,26 @@ class QCFQLAgent(ActorCritic):
         terms: dict[str, jax.Array] = {}
         info: dict[str, jax.Array] = {}
 
+        # Each network's input: the observation, read by its own encoder; or, with a shared
+        # encoder, that encoder's features of it (one pass, trained by the flow and TD losses;
+        # the student reads them without gradient).
+        flow_net, actor_net, critic = self.networks(heads=self.shared)
+        if self.shared:
+            features = self.encoder_net.apply({"params": params["encoder"]}, obs)
+            flow_in, actor_in, critic_in = (
+                {FEATURES: f} for f in (features, sg(features), features)
+            )
+        else:
+            flow_in = actor_in = critic_in = obs
+
         # One teacher encoder pass serves the flow loss and (without gradient) the teacher target.
-        flow_features = self.flow_net.apply({"params": params["flow"]}, obs, method="encode")
+        flow_features = flow_net.apply({"params": params["flow"]}, flow_in, method="encode")
         terms["flow"] = self.flow_loss(params["flow"], batch, key_flow, flow_features)
 
         # Student: same noise into teacher (target, no gradient) and student.
         z = jax.random.normal(key_distill, (n, dim))
         teacher = sg(self.integrate(sg(params["flow"]), sg(flow_features), z))
-        student = self.actor_net.apply({"params": params["actor"]}, obs, z)
+        student = actor_net.apply({"params": params["actor"]}, actor_in, z)
         terms["distill"] = masked_mean(jnp.mean(jnp.square(student - teacher), -1), start_weight)
         data_mse = masked_mean(
             jnp.square(jnp.clip(student, -1, 1) - batch["actions"]),
@@ -296,8 +370,7 @@ class QCFQLAgent(ActorCritic):
             return terms, info
 
         # One critic encoder pass: with gradient for the TD loss, frozen for the actor's -Q.
-        critic = self.critic_net
-        critic_features = critic.apply({"params": params["critic"]}, obs, method="encode")
+        critic_features = critic.apply({"params": params["critic"]}, critic_in, method="encode")
         qs = critic.apply(
             {"params": sg(params["critic"])},
             sg(critic_features),
@@ -313,15 +386,15 @@ class QCFQLAgent(ActorCritic):
         terms["actor"] = terms["q"] + c.alpha * terms["distill"]
 
         # Critic: next chunk from the current student, without gradient into the student.
+        next_obs, next_features = batch["next_observations"], None
+        if self.shared:  # one more pass of the shared encoder, without gradient
+            next_features = sg(self.encoder_net.apply({"params": params["encoder"]}, next_obs))
+            next_obs = {FEATURES: next_features}
         z_next = jax.random.normal(key_next, (n, dim))
         next_actions = jnp.clip(
-            self.actor_net.apply(
-                {"params": sg(params["actor"])}, batch["next_observations"], z_next
-            ),
-            -1.0,
-            1.0,
+            actor_net.apply({"params": sg(params["actor"])}, next_obs, z_next), -1.0, 1.0
         )
-        target, weight = self.critic_target(self.target_critic, batch, next_actions)
+        target, weight = self.critic_target(self.target_critic, batch, next_actions, next_features)
         q_data = critic.apply(
             {"params": params["critic"]}, critic_features, batch["actions"], method="heads"
         )
@@ -359,10 +432,14 @@ class QCFQLAgent(ActorCritic):
 
         grads, info = jax.grad(total_loss, has_aux=True)(self.params)
         names = ("critic",) if critic_only else ("critic", "flow", "actor")
+        if self.shared and not critic_only:  # the warm-up keeps the student's input as it is
+            names += ("encoder",)
         params, opt_state = self.apply_gradients(grads, names)
         info["critic/grad_norm"] = optax.tree.norm(grads["critic"])
         info["actor/grad_norm"] = optax.tree.norm(grads["actor"])
         info["actor/flow_grad_norm"] = optax.tree.norm(grads["flow"])
+        if self.shared:
+            info["encoder/grad_norm"] = optax.tree.norm(grads["encoder"])
         target = polyak(self.target_critic, params["critic"], self.config.tau)
         agent = self.replace(
             rng=rng, params=params, target_critic=target, opt_state=opt_state, step=self.step + 1
@@ -383,11 +460,14 @@ class QCFQLAgent(ActorCritic):
             )
             return terms["flow"] + terms["distill"], info
 
-        policy = {"flow": self.params["flow"], "actor": self.params["actor"]}
+        names = ("flow", "actor") + (("encoder",) if self.shared else ())
+        policy = {name: self.params[name] for name in names}
         grads, info = jax.grad(bc_loss, has_aux=True)(policy)
-        params, opt_state = self.apply_gradients(grads, ("flow", "actor"))
+        params, opt_state = self.apply_gradients(grads, names)
         info["actor/loss"] = info["actor/flow_loss"] + info["actor/distill_loss"]
         info["actor/grad_norm"] = optax.tree.norm(grads["actor"])
         info["actor/flow_grad_norm"] = optax.tree.norm(grads["flow"])
+        if self.shared:
+            info["encoder/grad_norm"] = optax.tree.norm(grads["encoder"])
         agent = self.replace(rng=rng, params=params, opt_state=opt_state, step=self.step + 1)
         return agent, info

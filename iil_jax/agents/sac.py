@@ -93,6 +93,8 @@ class SACConfig:
         if self.augment_pad < 0:
             raise ValueError(f"augment_pad must be >= 0, got {self.augment_pad}")
         self.encoder.validate()
+        if self.encoder.shared:
+            raise ValueError("encoder.shared: SAC keeps an encoder per network (QC-FQL only)")
 
 
 def tanh_gaussian_sample(
