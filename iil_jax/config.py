@@ -296,14 +296,21 @@ def build_config(values: dict[str, Any]) -> Config:
         )
     if "horizon" in method and getattr(cfg.agent, "horizon", None) != method["horizon"]:
         raise ConfigError(f"agent.horizon must be {method['horizon']} for {train.method}")
-    encoder_key = "agent.policy.encoder" if method["agent"] == "flow_bc" else "agent.encoder"
-    encoder = getattr(getattr(cfg.agent, "policy", cfg.agent), "encoder", None)
-    if encoder is not None and encoder.shared and cfg.env.obs_mode != "pixels":
-        raise ConfigError(
-            f"{encoder_key}.shared needs env.obs_mode=pixels: {cfg.env.obs_mode!r} observations "
-            "have no encoder to share"
-        )
+    key, encoder = encoder_of(cfg)
+    for name, value in (("shared", encoder.shared), ("init_from", encoder.init_from)):
+        if value and cfg.env.obs_mode != "pixels":
+            raise ConfigError(
+                f"{key}.{name} needs env.obs_mode=pixels: {cfg.env.obs_mode!r} observations "
+                "have no encoder"
+            )
     return cfg
+
+
+def encoder_of(cfg: Config) -> tuple[str, Any]:
+    """(config key, EncoderConfig) of the agent's observation encoder (BC's is its policy's)."""
+    if cfg.method["agent"] == "flow_bc":
+        return "agent.policy.encoder", cfg.agent.policy.encoder
+    return "agent.encoder", cfg.agent.encoder
 
 
 def check_mesh(cfg: Config, devices: int) -> None:

@@ -423,7 +423,9 @@ def export_agent(
         x = jax.ShapeDtypeStruct((1, policy_agent.chunk_dim), jnp.float32)
         want = jax.eval_shape(policy_agent.actor_net.init, jax.random.key(0), example, x)
         want = want["params"]
-    acting = policy_agent.params["actor"] if kind == "sac" else policy_agent.standalone_params("actor")
+    acting = (
+        policy_agent.params["actor"] if kind == "sac" else policy_agent.standalone_params("actor")
+    )
     num_seeds = _stacked_seeds(acting, want)
     if num_seeds is not None:
         agent = _select_seed(agent, seed_index, num_seeds)

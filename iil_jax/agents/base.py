@@ -21,7 +21,7 @@ import jax
 import optax
 from flax import struct
 
-from iil_jax.agents.networks import make_optimizer
+from iil_jax.agents.networks import load_encoder, make_optimizer, with_encoder
 
 Params = Any
 Batch = Mapping[str, Any]
@@ -69,6 +69,23 @@ class ActorCritic(struct.PyTreeNode):
 
     # what `sample_actions` reads: all a policy directory keeps (`checkpoint.save_policy`)
     acting_paths: ClassVar[tuple[tuple[str, ...], ...]] = (("params", "actor"),)
+
+    @property
+    def encoder_paths(self) -> tuple[tuple[str, ...], ...]:
+        """Where the agent's observation encoders' parameters are (attribute, then keys)."""
+        return (
+            ("params", "actor", "obs_encoder"),
+            ("params", "critic", "obs_encoder"),
+            ("target_critic", "obs_encoder"),
+        )
+
+    def with_pretrained_encoder(self) -> ActorCritic:
+        """The agent with every encoder set to ``config.encoder.init_from``'s weights (the
+        trainer calls it once, after creating the agent and before Stage I)."""
+        source = self.config.encoder.init_from
+        if not source:
+            return self
+        return with_encoder(self, self.encoder_paths, load_encoder(source), source)
 
     @property
     def tx(self) -> optax.GradientTransformation:

@@ -77,7 +77,7 @@ class FlowBCAgent(struct.PyTreeNode):
         """What `sample_actions` reads: the flow teacher or the one-step student."""
         net = "flow" if self.config.act_with == "teacher" else "actor"
         encoder = (("policy", "params", "encoder"),) if self.policy.shared else ()
-        return (("policy", "params", net),) + encoder
+        return (("policy", "params", net), *encoder)
 
     @classmethod
     def create(
@@ -91,6 +91,10 @@ class FlowBCAgent(struct.PyTreeNode):
         config = FlowBCConfig() if config is None else config
         config.validate()
         return cls(QCFQLAgent.create(key, example_obs, act_dim, config.policy), config)
+
+    def with_pretrained_encoder(self) -> FlowBCAgent:
+        """The policy's encoders set to ``config.policy.encoder.init_from``'s weights."""
+        return self.replace(policy=self.policy.with_pretrained_encoder())
 
     def pretrain(self, batch: Batch) -> tuple[FlowBCAgent, dict[str, jax.Array]]:
         """One flow-matching + distillation step (pure, scannable)."""

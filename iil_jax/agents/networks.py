@@ -13,13 +13,17 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
+from flax import serialization
 
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
     "gelu": nn.gelu,
@@ -120,6 +124,10 @@ class EncoderConfig:
     # flow loss and the critic's TD loss, its features read without gradient by the student
     # (DrQ-v2's scheme). False: each network owns its encoder, as in FQL and QC.
     shared: bool = False
+    # A pretrained encoder file (`save_encoder`; experiments/pretrain_encoder.py) whose weights
+    # replace the random ones of every encoder the agent has, before Stage I. "": from scratch.
+    # Read by a fresh run only, so a saved run's config loads where the file is absent.
+    init_from: str = ""
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first impossible field."""
@@ -254,6 +262,61 @@ class PixelEncoder(nn.Module):
             embeddings.append(obs[cfg.proprio_key].astype(jnp.float32))
         fused = jnp.concatenate(embeddings, axis=-1)
         return MLP(cfg.fusion_dims, activation="gelu", layer_norm=True, name="fusion")(fused)
+
+
+# ----------------------------------------------------------------------------------------------
+# Pretrained encoders: the ObsEncoder's parameters as one msgpack file, its description beside
+# ----------------------------------------------------------------------------------------------
+
+
+def save_encoder(path: str | Path, params: Any, meta: Mapping[str, Any]) -> Path:
+    """Write an :class:`ObsEncoder`'s parameters to ``path`` (msgpack) and ``meta`` (what it was
+    trained on, its encoder config) to ``path`` + ``.json``. Returns ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(serialization.msgpack_serialize(jax.tree.map(np.asarray, params)))
+    Path(f"{path}.json").write_text(json.dumps(dict(meta), indent=1) + "\n")
+    return path
+
+
+def load_encoder(path: str | Path) -> Any:
+    """The parameters `save_encoder` wrote; ``ValueError`` naming the file if it is unreadable."""
+    try:
+        params = serialization.msgpack_restore(Path(path).read_bytes())
+    except (OSError, ValueError, TypeError) as e:
+        raise ValueError(f"encoder.init_from: {path} is not an encoder file ({e})") from e
+    if not isinstance(params, dict) or "pixels" not in params:
+        raise ValueError(f"encoder.init_from: {path} holds no pixel encoder")
+    return params
+
+
+def with_encoder(agent: Any, paths: Sequence[Sequence[str]], params: Any, source: str) -> Any:
+    """``agent`` with the encoder subtree at each of ``paths`` (attribute, then dict keys)
+    replaced by ``params``, broadcast over any leading (seed) axis and cast to the old dtype.
+    ``ValueError`` naming ``source`` if the structure or a shape differs."""
+    want = jax.tree.structure(params)
+
+    def replace(tree: Any, keys: Sequence[str]) -> Any:
+        if not keys:
+            if jax.tree.structure(tree) != want:
+                raise ValueError(f"encoder.init_from: {source} is another encoder architecture")
+
+            def put(old: jax.Array, new: np.ndarray) -> jax.Array:
+                own = tuple(old.shape[len(old.shape) - new.ndim :])  # without a seed axis
+                if own != new.shape:
+                    raise ValueError(
+                        f"encoder.init_from: {source} has a leaf of shape {new.shape} where the "
+                        f"agent's encoder has {own}"
+                    )
+                value = jnp.broadcast_to(jnp.asarray(new, old.dtype), old.shape)
+                return jax.device_put(value, getattr(old, "sharding", None))
+
+            return jax.tree.map(put, tree, params)
+        return {**tree, keys[0]: replace(tree[keys[0]], keys[1:])}
+
+    for attr, *keys in paths:
+        agent = agent.replace(**{attr: replace(getattr(agent, attr), keys)})
+    return agent
 
 
 def has_images(obs: Mapping[str, Any], config: EncoderConfig) -> bool:

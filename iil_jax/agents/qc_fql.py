@@ -185,6 +185,13 @@ class QCFQLAgent(ActorCritic):
         """What `sample_actions` reads: the student, and the shared encoder if there is one."""
         return (("params", "actor"),) + ((("params", "encoder"),) if self.shared else ())
 
+    @property
+    def encoder_paths(self) -> tuple[tuple[str, ...], ...]:
+        if self.shared:
+            return (("params", "encoder"),)
+        nets = [("params", name, "obs_encoder") for name in ("flow", "actor", "critic")]
+        return (*nets, ("target_critic", "obs_encoder"))
+
     def standalone_params(self, name: str, params: dict[str, Params] | None = None) -> Params:
         """Parameters of network ``name`` (``'flow'``, ``'actor'``, ``'critic'``) as its
         stand-alone form reads them: with a shared encoder, that encoder's parameters sit where

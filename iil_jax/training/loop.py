@@ -343,6 +343,20 @@ def abstract_state(cfg: config_lib.Config, num_seeds: int = 1) -> TrainState:
     return jax.eval_shape(init, seed_keys(tuple(range(num_seeds))), recorded_demos(cfg))[0]
 
 
+def check_pretrained_encoder(cfg: config_lib.Config) -> None:
+    """A fresh run's ``encoder.init_from`` must be an encoder file that fits the agent's
+    encoders: ``ConfigError`` naming the key otherwise, before anything compiles."""
+    key, encoder = config_lib.encoder_of(cfg)
+    if not encoder.init_from:
+        return
+    if not Path(encoder.init_from).is_file():
+        raise config_lib.ConfigError(f"{key}.init_from: no file {encoder.init_from}")
+    try:
+        checkpoint.abstract_policy(cfg).with_pretrained_encoder()
+    except ValueError as e:
+        raise config_lib.ConfigError(f"{key}.{str(e).removeprefix('encoder.')}") from None
+
+
 def recorded_demos(cfg: config_lib.Config) -> tuple[Any, dict] | None:
     """Stage I's recorded demonstrations (`phases.load_demonstrations`) when the config names a
     set (``train.demos_path``), else None (the demonstrator records them in the run)."""
@@ -437,6 +451,9 @@ class _Session:
         tc = self.cfg.train
         t0 = time.perf_counter()
         state, stats = self.ph.init(seed_keys(self.seeds), recorded_demos(self.cfg))
+        # a pretrained encoder replaces the random one before anything learns (host side: its
+        # weights are not baked into the init program)
+        state = state.replace(agent=state.agent.with_pretrained_encoder())
         for seed, row in zip(self.seeds, self.per_seed(sharding.fetch(stats)), strict=True):
             self.logger.log(0, {**row, "time/demos_s": time.perf_counter() - t0}, "demos", seed)
         if tc.bc_steps:
@@ -519,6 +536,7 @@ def run(
         if tc.compile_workers:
             run.precompile(state)
     else:
+        check_pretrained_encoder(cfg)
         if tc.compile_workers:
             run.precompile()
         state, start, env_steps = run.stage_one(), 0, 0
