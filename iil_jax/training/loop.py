@@ -454,6 +454,8 @@ class _Session:
         # a pretrained encoder replaces the random one before anything learns (host side: its
         # weights are not baked into the init program)
         state = state.replace(agent=state.agent.with_pretrained_encoder())
+        if source := config_lib.encoder_of(self.cfg)[1].init_from:
+            self.logger.console(f"encoders start from {source}")
         for seed, row in zip(self.seeds, self.per_seed(sharding.fetch(stats)), strict=True):
             self.logger.log(0, {**row, "time/demos_s": time.perf_counter() - t0}, "demos", seed)
         if tc.bc_steps:
