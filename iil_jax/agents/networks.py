@@ -2,7 +2,8 @@
 
 Everything here is randomly initialised. The paper's ResNet-10 (as in HIL-SERL) starts from
 ImageNet weights, but the MJX trainer runs on machines that cannot reach the internet, so no
-pretrained weights are fetched; the backbone is trained from scratch together with the agent.
+pretrained weights are fetched; the backbone is trained together with the agent, from scratch
+or from an encoder pretrained on this project's own frames (`EncoderConfig.init_from`).
 
 Observations are dict pytrees. State mode: ``{'state': float32[N, obs_dim]}``. Pixel mode:
 ``{'proprio': float32[N, 18], 'wrist': uint8[N, H, W, 3], 'side': uint8[N, H, W, 3]}``.
@@ -346,7 +347,8 @@ class ObsEncoder(nn.Module):
 
 # ----------------------------------------------------------------------------------------------
 # Heads used by the agents. Each owns its encoder: actor and critic features are not shared,
-# as in FQL/QC, so no loss leaks into another network through a common trunk.
+# as in FQL/QC, so no loss leaks into another network through a common trunk (QC-FQL's
+# `encoder.shared` instead feeds them one encoder's features, read as a state vector).
 # ----------------------------------------------------------------------------------------------
 
 
