@@ -110,28 +110,27 @@ def assert_mostly_unclipped(actions) -> None:
     assert np.mean(np.abs(np.asarray(actions)) < 1.0) > 0.4
 
 
-@pytest.fixture(scope="module")
-def qc_pixels(tmp_path_factory):
+def exported_qc_pixels(tmp_path_factory, name: str, encoder: EncoderConfig):
+    """(config, perturbed pixel QC-FQL agent, its export directory) for ``encoder``."""
     agent_cfg = QCFQLConfig(
-        horizon=2, actor_hidden_dims=HIDDEN, critic_hidden_dims=(16,), encoder=SMALL_ENCODER
+        horizon=2, actor_hidden_dims=HIDDEN, critic_hidden_dims=(16,), encoder=encoder
     )
     cfg, agent = make("qc_fql", agent_cfg, PIXEL_SPEC)
-    out = tmp_path_factory.mktemp("qc_pixels")
+    out = tmp_path_factory.mktemp(name)
     export.export_agent(cfg, agent, out, teacher=True, obs_spec=PIXEL_SPEC)
     return cfg, agent, out
+
+
+@pytest.fixture(scope="module")
+def qc_pixels(tmp_path_factory):
+    return exported_qc_pixels(tmp_path_factory, "qc_pixels", SMALL_ENCODER)
 
 
 @pytest.fixture(scope="module")
 def qc_pixels_shared(tmp_path_factory):
     """One encoder for teacher, student and critic: the export carries it in both networks."""
-    encoder = dataclasses.replace(SMALL_ENCODER, shared=True)
-    agent_cfg = QCFQLConfig(
-        horizon=2, actor_hidden_dims=HIDDEN, critic_hidden_dims=(16,), encoder=encoder
-    )
-    cfg, agent = make("qc_fql", agent_cfg, PIXEL_SPEC)
-    out = tmp_path_factory.mktemp("qc_pixels_shared")
-    export.export_agent(cfg, agent, out, teacher=True, obs_spec=PIXEL_SPEC)
-    return cfg, agent, out
+    shared = dataclasses.replace(SMALL_ENCODER, shared=True)
+    return exported_qc_pixels(tmp_path_factory, "qc_pixels_shared", shared)
 
 
 @pytest.fixture(scope="module")
