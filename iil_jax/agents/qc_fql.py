@@ -192,14 +192,13 @@ class QCFQLAgent(ActorCritic):
         nets = [("params", name, "obs_encoder") for name in ("flow", "actor", "critic")]
         return (*nets, ("target_critic", "obs_encoder"))
 
-    def standalone_params(self, name: str, params: dict[str, Params] | None = None) -> Params:
+    def standalone_params(self, name: str) -> Params:
         """Parameters of network ``name`` (``'flow'``, ``'actor'``, ``'critic'``) as its
         stand-alone form reads them: with a shared encoder, that encoder's parameters sit where
         the network's own encoder's would, so acting and export are the same either way."""
-        params = self.params if params is None else params
         if not self.shared:
-            return params[name]
-        return {**params[name], "obs_encoder": params["encoder"]}
+            return self.params[name]
+        return {**self.params[name], "obs_encoder": self.params["encoder"]}
 
     @classmethod
     def create(
