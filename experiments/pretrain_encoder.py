@@ -19,7 +19,7 @@ Usage::
     python experiments/pretrain_encoder.py --impl warp --worlds 256 --steps 600 --every 4 \\
         --train-steps 3000 --out assets/encoders/resnet10_pose.msgpack
     python experiments/pretrain_encoder.py --worlds 2 --steps 8 --every 2 --train-steps 4 \\
-        --batch 4 --set agent.encoder.stage_widths=[8] --out /tmp/enc.msgpack   # CPU smoke
+        --batch 4 --set agent.encoder.stage_widths=[8] --out enc_smoke.msgpack   # CPU smoke
 """
 
 from __future__ import annotations
