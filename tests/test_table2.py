@@ -146,7 +146,7 @@ def test_the_ordering_against_the_papers_is_kendalls_tau_over_method_pairs():
 
 
 def test_the_committed_table_is_what_the_report_makes_of_its_runs(tmp_path):
-    """experiments/table2/ holds the H100 table's run files (no checkpoints) and its report:
+    """experiments/table2/ holds the table's run files (no checkpoints) and its report:
     redrawn from those files, the report is the committed one, figure for figure."""
     import shutil
 
@@ -159,8 +159,11 @@ def test_the_committed_table_is_what_the_report_makes_of_its_runs(tmp_path):
     assert json.loads((tmp_path / "table2.json").read_text()) == want
     body = lambda p: p.read_text().split("\n", 3)[3]  # the header names its --out
     assert body(tmp_path / "table2.md") == body(committed / "table2.md")
-    assert len(want["table"]) == 5 and want["best"]["qc_fql"] == "utd200"
-    assert [s["seed"] for s in want["table"]["qc_fql"]["utd200"]["seeds"]] == [0, 1, 2, 3, 4]
+    assert len(want["table"]) == 5 and want["best"]["qc_fql"] == "utd2000"
+    for method in ("qc_fql", "fql_h1", "hil_serl", "qc_fql_no_interv"):  # the sweep is complete
+        for setting in ("utd200", "utd2000"):
+            seeds = want["table"][method][setting]["seeds"]
+            assert [s["seed"] for s in seeds] == [0, 1, 2, 3, 4], (method, setting)
 
 
 def test_training_success_is_the_last_three_epochs_alone_and_helped(tmp_path):
