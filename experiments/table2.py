@@ -78,6 +78,7 @@ EXTRA = {
 }
 OFFLINE = {"demos": ()}  # BC: its demonstrations only, one setting
 TARGET = 0.9  # success for "steps to 90%"
+SHARING = "sharing.json"  # in a run's root: the runs that shared its machine while it trained
 T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 
 
@@ -121,6 +122,14 @@ def status(root: Path) -> tuple[str, Path | None]:
         if (d / "checkpoints").is_dir() and any((d / "checkpoints").iterdir()):
             return "partial", d
     return "new", None
+
+
+def note_sharing(root: Path, other: str | None = None) -> None:
+    """Adds `other` to the runs that shared the machine with the run at `root`, kept in
+    root/sharing.json (an empty list: the run had the machine to itself; resumed runs add)."""
+    path = root / SHARING
+    keys = set(json.loads(path.read_text())["shared_with"]) if path.is_file() else set()
+    path.write_text(json.dumps({"shared_with": sorted(keys | ({other} if other else set()))}))
 
 
 def command(run: dict, root: Path, args) -> list[str]:
@@ -169,6 +178,10 @@ def train_all(runs: list[dict], out: Path, args) -> None:
             log = (root / "train.log").open("a")
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
             log.close()  # the child holds its own descriptor
+            for other, other_root, _ in running:  # they share the machine from now on
+                note_sharing(other_root, run["key"])
+                note_sharing(root, other["key"])
+            note_sharing(root)
             running.append((run, root, proc))
         time.sleep(0.2 if args.jobs == 1 else 5.0)
         for item in [r for r in running if r[2].poll() is not None]:
@@ -185,6 +198,8 @@ def train_all(runs: list[dict], out: Path, args) -> None:
 def read_run(run_dir: Path) -> list[dict]:
     """Per seed: final success, curves and the installer's totals, from one run directory."""
     lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines() if x]
+    sharing = run_dir.parent / SHARING
+    shared = json.loads(sharing.read_text())["shared_with"] if sharing.is_file() else None
     final = json.loads((run_dir / "final_eval.json").read_text())
     dt = yaml.safe_load((run_dir / "config.yaml").read_text())["env"]["control_dt"]
     card = _card(final.get("machine", {}).get("device"))
@@ -214,6 +229,7 @@ def read_run(run_dir: Path) -> list[dict]:
                         if k.startswith("eval/hazard_episodes/")},
             "env_steps": max((m["step"] for m in mine), default=0),
             "wall_min": max((m.get("time/elapsed_s", 0.0) for m in mine), default=0.0) / 60,
+            "shared_with": shared,  # the other runs on the machine while it ran (None: unknown)
             "steps_to_target": reached[0][0] if reached else None,
             "min_to_target": reached[0][1] / 60 if reached else None,
             "takeover_min": online[-1].get("installer/cumulative_takeover_min") if online else None,
@@ -350,6 +366,12 @@ def _hazards(seeds: list[dict]) -> str:
     return f"{share('excess_wedge'):.1%} / {share('excess_force'):.1%}"
 
 
+def _shared(keys: list[str] | None) -> str:
+    if keys is None:
+        return "not recorded"
+    return ", ".join("/".join(k.split("/")[:2]) for k in keys) or "none"
+
+
 def write_report(table: dict, out: Path, args) -> str:
     """table2.md (best setting per method, then every run), table2.json; returns the markdown."""
     lines = [
@@ -368,12 +390,8 @@ def write_report(table: dict, out: Path, args) -> str:
         "Held-out hazards: the share of held-out episodes, seated or not, with a step of the "
         "installer's excess-wedge hazard (a loaded panel tilted inside the opening) and of its "
         "excess-force hazard (a buck surface pushed too hard; `iil_jax/installer/predicates.py`)."
-        + (
-            f" {args.jobs} runs shared the machine at a time (`--jobs`), so a run's minutes are "
-            "not its minutes alone."
-            if args.jobs > 1
-            else ""
-        ),
+        + " A run's wall minutes are its own only where no other run shared its machine (the "
+        "last column of the list of every run).",
         "",
         "| method | best setting | card | seeds | success (95% CI) | paper | after BC | "
         "seeds >= 90% at the end | env steps to 90% | min to 90% | takeover min | "
@@ -462,8 +480,9 @@ def write_report(table: dict, out: Path, args) -> str:
         "",
         "## Every run",
         "",
-        "| method | setting | overrides | seed | success | env steps | card | wall min | run |",
-        "|---|---|---|---:|---:|---:|---|---:|---|",
+        "| method | setting | overrides | seed | success | env steps | card | wall min | run | "
+        "machine shared with |",
+        "|---|---|---|---:|---:|---:|---|---:|---|---|",
     ]
     for method, settings in table.items():
         for setting, cell in settings.items():
@@ -471,7 +490,8 @@ def write_report(table: dict, out: Path, args) -> str:
                 sets = " ".join(cell["overrides"]) or "-"
                 lines.append(
                     f"| {method} | {setting} | {sets} | {s['seed']} | {100 * s['success']:.1f}% | "
-                    f"{s['env_steps']:,} | {s['card']} | {s['wall_min']:.1f} | {s['run']} |"
+                    f"{s['env_steps']:,} | {s['card']} | {s['wall_min']:.1f} | {s['run']} | "
+                    f"{_shared(s.get('shared_with'))} |"
                 )
     text = "\n".join(lines) + "\n"
     (out / "table2.md").write_text(text)

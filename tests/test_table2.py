@@ -105,6 +105,15 @@ def test_runs_side_by_side_that_fail_are_all_tried_and_named(tmp_path, capsys):
         assert "no_such_key" in (tmp_path / "runs" / key / "train.log").read_text()
     started = [line for line in capsys.readouterr().out.splitlines() if line.startswith("[")]
     assert len(started) == 2
+    # each run records the other as sharing its machine; the report names them
+    for key, other in (
+        ("bc/demos/seed0", "qc_fql/utd200/seed0"),
+        ("qc_fql/utd200/seed0", "bc/demos/seed0"),
+    ):
+        record = json.loads((tmp_path / "runs" / key / table2.SHARING).read_text())
+        assert record["shared_with"] == [other]
+    assert table2._shared([]) == "none" and table2._shared(None) == "not recorded"
+    assert table2._shared(["bc/demos/seed0"]) == "bc/demos"
 
 
 @pytest.mark.slow  # three tiny training processes (18 min on 2 shared CPU cores, compilation)
