@@ -11,8 +11,9 @@ further calls with ``block_until_ready``. Two modes:
 With ``--pixels N`` the observation is the pixel mode's (two uint8 NxN cameras and the 18-D
 proprio) through the paper-sized ResNet-10 encoder with random crops, and ``--encoder-dtype``
 compares the backbone's compute dtypes (float32, bfloat16) in one process; ``--encoder-shared
-false,true`` compares QC-FQL's encoder per network with one shared encoder, and ``--unroll-flow``
-its looped and unrolled Euler teacher, in one process the same way. XLA reads
+false,true`` compares QC-FQL's encoder per network with one shared encoder, ``--encoder-freeze
+false,true`` a trained backbone with a frozen (pretrained) one, and ``--unroll-flow`` QC-FQL's
+looped and unrolled Euler teacher, in one process the same way. XLA reads
 ``XLA_FLAGS`` once per process, so ``--xla-flags`` runs each flag set (``;``-separated) in a
 fresh process of this script, the sets alternated ``--rounds`` times, into one JSON; a set
 that XLA rejects is reported and the others still run.
@@ -25,6 +26,8 @@ Usage::
         --encoder-dtype float32,bfloat16 --iters 20 --capacity 20000
     python experiments/bench_learner.py --pixels 128 --agents qc_fql --modes replay \
         --encoder-shared false,true --iters 20 --capacity 20000
+    python experiments/bench_learner.py --pixels 128 --modes replay --encoder-freeze false,true \
+        --iters 20 --capacity 20000
     python experiments/bench_learner.py --agents qc_fql --unroll-flow false,true --iters 500
     python experiments/bench_learner.py --agents qc_fql --modes learner --iters 500 --rounds 2 \
         --xla-flags "default;--xla_gpu_enable_command_buffer=" --out flags.json
@@ -77,6 +80,11 @@ def parse_args() -> argparse.Namespace:
         "--encoder-shared",
         default="false",
         help="pixels, qc_fql: comma list of false (an encoder per network), true (one shared)",
+    )
+    parser.add_argument(
+        "--encoder-freeze",
+        default="false",
+        help="pixels: comma list of false (the backbone learns), true (frozen, as pretrained)",
     )
     parser.add_argument(
         "--unroll-flow", default="default", help="qc_fql: comma list of default, false, true"
@@ -182,14 +190,16 @@ def make_agent(
     key: jax.Array,
     example_obs: Any,
     args: argparse.Namespace,
-    variant: tuple[str, str, str],
+    variant: tuple[str, str, str, str],
 ):
     """Agent with the default (paper-sized) networks and its chunk length; ``variant`` is
-    (encoder dtype, encoder shared, unroll)."""
-    dtype, shared, unroll = variant
+    (encoder dtype, encoder shared, backbone frozen, unroll). A frozen backbone keeps its
+    random weights here: the speed does not depend on where they came from."""
+    dtype, shared, frozen, unroll = variant
+    encoder = EncoderConfig(dtype=dtype, shared=shared == "true", freeze_backbone=frozen == "true")
     common = {
         "batch_size": args.batch,
-        "encoder": EncoderConfig(dtype=dtype, shared=shared == "true"),
+        "encoder": encoder,
         "augment_pad": args.augment_pad,
     }
     if name == "qc_fql":
@@ -268,11 +278,15 @@ def main() -> None:
     shareds = args.encoder_shared.split(",") if args.pixels else ["false"]
     if bad := [u for u in shareds if u not in ("false", "true")]:
         raise SystemExit(f"--encoder-shared: {bad[0]!r} is not one of false, true")
+    freezes = args.encoder_freeze.split(",") if args.pixels else ["false"]
+    if bad := [u for u in freezes if u not in ("false", "true")]:
+        raise SystemExit(f"--encoder-freeze: {bad[0]!r} is not one of false, true")
     key_buffer, key_agent, key_run = jax.random.split(jax.random.key(args.seed), 3)
     buffer = random_buffer(key_buffer, args)
     example_obs = jax.tree.map(lambda x: x[:1], random_obs(key_buffer, (1,), args))
     header = (
-        f"{'agent':<8} {'h':>3} {'mode':<8} {'dtype':<9} {'shared':<6} {'unroll':<7} "
+        f"{'agent':<8} {'h':>3} {'mode':<8} {'dtype':<9} {'shared':<6} {'frozen':<6} "
+        f"{'unroll':<7} "
         f"{'updates/s':>10} {'ms/update':>10} {'warmup s':>9}"
     )
     print(header)
@@ -284,23 +298,24 @@ def main() -> None:
                 raise ValueError(f"unknown mode {mode!r}; valid: learner, replay")
             qc = name == "qc_fql"
             variants = itertools.product(
-                dtypes, shareds if qc else ["false"], unrolls if qc else ["-"]
+                dtypes, shareds if qc else ["false"], freezes, unrolls if qc else ["-"]
             )
-            for dtype, shared, unroll in variants:
+            for dtype, shared, frozen, unroll in variants:
                 agent, horizon = make_agent(
-                    name, key_agent, example_obs, args, (dtype, shared, unroll)
+                    name, key_agent, example_obs, args, (dtype, shared, frozen, unroll)
                 )
                 run = build_run(mode, horizon, args)
                 warmup, times = time_calls(run, agent, buffer, key_run, args.repeats)
                 per_call = statistics.median(times)
                 rate = args.iters / per_call
                 print(
-                    f"{name:<8} {horizon:>3} {mode:<8} {dtype:<9} {shared:<6} {unroll:<7} "
-                    f"{rate:>10.1f} {1e3 * per_call / args.iters:>10.2f} {warmup:>9.1f}"
+                    f"{name:<8} {horizon:>3} {mode:<8} {dtype:<9} {shared:<6} {frozen:<6} "
+                    f"{unroll:<7} {rate:>10.1f} {1e3 * per_call / args.iters:>10.2f} {warmup:>9.1f}"
                 )
                 rows.append(
                     {"agent": name, "horizon": horizon, "mode": mode, "encoder_dtype": dtype,
-                     "encoder_shared": shared, "unroll_flow": unroll, "updates_per_s": rate,
+                     "encoder_shared": shared, "encoder_frozen": frozen, "unroll_flow": unroll,
+                     "updates_per_s": rate,
                      "ms_per_update": 1e3 * per_call / args.iters, "warmup_s": warmup,
                      "call_s": times}
                 )  # fmt: skip

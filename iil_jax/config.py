@@ -303,6 +303,11 @@ def build_config(values: dict[str, Any]) -> Config:
                 f"{key}.{name} needs env.obs_mode=pixels: {cfg.env.obs_mode!r} observations "
                 "have no encoder"
             )
+    if encoder.freeze_backbone and not encoder.init_from:
+        raise ConfigError(
+            f"{key}.freeze_backbone keeps a pretrained backbone fixed: set {key}.init_from to "
+            "an encoder file (experiments/pretrain_encoder.py), or leave the backbone trainable"
+        )
     return cfg
 
 

@@ -91,6 +91,10 @@ def test_a_run_checks_the_file_before_compiling(encoder_file, tmp_path):
     path = save_encoder(tmp_path / "env.msgpack", params, {})
     with pytest.raises(config_lib.ConfigError, match=r"agent\.encoder\.init_from needs env"):
         config_lib.load_config(None, [f"agent.encoder.init_from={path}"])
+    with pytest.raises(
+        config_lib.ConfigError, match=r"agent\.encoder\.freeze_backbone .*init_from"
+    ):
+        config_lib.load_config(None, [*TINY_OVERRIDES, "agent.encoder.freeze_backbone=true"])
     missing = config_lib.load_config(
         None, [*TINY_OVERRIDES, f"agent.encoder.init_from={tmp_path}/x"]
     )

@@ -341,6 +341,52 @@ def test_a_shared_encoder_learns_from_teacher_and_critic_in_fewer_passes():
         QCFQLAgent.create(key, {"state": jnp.zeros((2, 5))}, 7, shared)
 
 
+@pytest.mark.parametrize(
+    "shared", [pytest.param(False, marks=pytest.mark.slow), True]
+)  # per network: ~40 s on 2 CPU cores
+def test_a_frozen_backbone_keeps_its_weights_and_runs_no_backward_pass(shared):
+    """`encoder.freeze_backbone`: an update leaves every ResNet weight exactly as it was and
+    still trains the spatial kernels, bottlenecks and fusion; its program holds no backward
+    convolution, so it runs only the forward passes of the trainable backbone's update."""
+    batch = pixel_batch()
+    encoder = dataclasses.replace(TINY_ENCODER, shared=shared)
+    configs = {
+        frozen: tiny_config(
+            horizon=2, flow_steps=2, encoder=dataclasses.replace(encoder, freeze_backbone=frozen)
+        )
+        for frozen in (False, True)
+    }
+    agents = {f: QCFQLAgent.create(jax.random.key(1), batch["observations"], 7, c)
+              for f, c in configs.items()}  # fmt: skip
+    before = agents[True]
+    after, _ = jax.jit(lambda a, b: a.update(b))(before, batch)
+
+    def leaves(params, in_backbone):
+        flat = jax.tree_util.tree_flatten_with_path(params)[0]
+        return [v for p, v in flat if ("backbone" in jax.tree_util.keystr(p)) == in_backbone]
+
+    fixed = leaves(before.params, True)
+    assert len(fixed) > 0 and len(fixed) == len(leaves(after.params, True))
+    for old, new in zip(fixed, leaves(after.params, True), strict=True):
+        np.testing.assert_array_equal(old, new)
+    heads = ("spatial_wrist", "proj_wrist", "fusion")
+    changed = lambda a, b: any(not np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    pixel_keys = lambda params: [
+        v for p, v in jax.tree_util.tree_flatten_with_path(params)[0]
+        if any(h in jax.tree_util.keystr(p) for h in heads)
+    ]  # fmt: skip
+    assert changed(pixel_keys(before.params), pixel_keys(after.params)), "the heads learn"
+
+    def count(agent):
+        return _convolutions(jax.make_jaxpr(lambda a, b: a.update(b))(agent, batch).jaxpr)
+
+    passes = {f: count(a) for f, a in agents.items()}
+    # the test encoder has 3 convolutions; forward passes: 5 with an encoder per network
+    # (teacher, student, critic on s; student, target critic on s'), 2 with a shared one
+    forward = 3 * (2 if shared else 5)
+    assert passes == {False: (11 if shared else 30), True: forward}, passes
+
+
 @pytest.mark.slow  # ~30 s on 2 CPU cores: three conv encoders to compile, forward and backward
 @pytest.mark.parametrize("shared", [False, True])
 def test_pixel_observations_update(shared):

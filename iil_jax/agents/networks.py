@@ -129,6 +129,10 @@ class EncoderConfig:
     # replace the random ones of every encoder the agent has, before Stage I. "": from scratch.
     # Read by a fresh run only, so a saved run's config loads where the file is absent.
     init_from: str = ""
+    # Keep the ResNet backbone as `init_from` gave it (HIL-SERL freezes its pretrained
+    # ResNet-10): no gradient reaches it, so an update runs no backward pass through the
+    # convolutions. The spatial kernels, bottlenecks and fusion MLP still learn.
+    freeze_backbone: bool = False
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first impossible field."""
@@ -253,7 +257,10 @@ class PixelEncoder(nn.Module):
             COMPUTE_DTYPES[cfg.dtype],
             name="backbone",
         )
-        feature_maps = jnp.split(backbone(images), len(keys), axis=0)
+        maps = backbone(images)
+        if cfg.freeze_backbone:  # zero gradients: Adam leaves the weights exactly as loaded
+            maps = jax.lax.stop_gradient(maps)
+        feature_maps = jnp.split(maps, len(keys), axis=0)
         embeddings = []
         for key, fmap in zip(keys, feature_maps, strict=True):
             emb = SpatialLearnedEmbeddings(cfg.spatial_features, name=f"spatial_{key}")(fmap)
