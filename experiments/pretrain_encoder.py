@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     cfg = config_lib.load_config(args.config, args.set)
     _, encoder = config_lib.encoder_of(cfg)
-    encoder = dataclasses.replace(encoder, init_from="", shared=False)
+    encoder = dataclasses.replace(encoder, init_from="", shared=False, freeze_backbone=False)
     env_cfg = dataclasses.replace(
         cfg.env, impl=args.impl, num_envs=args.worlds, obs_mode="pixels"
     )  # fmt: skip

@@ -297,7 +297,12 @@ def build_config(values: dict[str, Any]) -> Config:
     if "horizon" in method and getattr(cfg.agent, "horizon", None) != method["horizon"]:
         raise ConfigError(f"agent.horizon must be {method['horizon']} for {train.method}")
     key, encoder = encoder_of(cfg)
-    for name, value in (("shared", encoder.shared), ("init_from", encoder.init_from)):
+    pixel_only = (
+        ("shared", encoder.shared),
+        ("init_from", encoder.init_from),
+        ("freeze_backbone", encoder.freeze_backbone),
+    )
+    for name, value in pixel_only:
         if value and cfg.env.obs_mode != "pixels":
             raise ConfigError(
                 f"{key}.{name} needs env.obs_mode=pixels: {cfg.env.obs_mode!r} observations "

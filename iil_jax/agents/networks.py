@@ -3,7 +3,8 @@
 Everything here is randomly initialised. The paper's ResNet-10 (as in HIL-SERL) starts from
 ImageNet weights, but the MJX trainer runs on machines that cannot reach the internet, so no
 pretrained weights are fetched; the backbone is trained together with the agent, from scratch
-or from an encoder pretrained on this project's own frames (`EncoderConfig.init_from`).
+or from an encoder pretrained on this project's own frames (`EncoderConfig.init_from`), or kept
+as that file gave it (`EncoderConfig.freeze_backbone`).
 
 Observations are dict pytrees. State mode: ``{'state': float32[N, obs_dim]}``. Pixel mode:
 ``{'proprio': float32[N, 18], 'wrist': uint8[N, H, W, 3], 'side': uint8[N, H, W, 3]}``.
@@ -258,7 +259,9 @@ class PixelEncoder(nn.Module):
             name="backbone",
         )
         maps = backbone(images)
-        if cfg.freeze_backbone:  # zero gradients: Adam leaves the weights exactly as loaded
+        # frozen: zero gradients, so plain Adam (no weight decay) leaves the online weights
+        # exactly as loaded; a target critic's copy follows them by Polyak averaging
+        if cfg.freeze_backbone:
             maps = jax.lax.stop_gradient(maps)
         feature_maps = jnp.split(maps, len(keys), axis=0)
         embeddings = []
