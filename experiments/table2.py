@@ -124,12 +124,19 @@ def status(root: Path) -> tuple[str, Path | None]:
     return "new", None
 
 
-def note_sharing(root: Path, other: str | None = None) -> None:
-    """Adds `other` to the runs that shared the machine with the run at `root`, kept in
-    root/sharing.json (an empty list: the run had the machine to itself; resumed runs add)."""
+def note_sharing(root: Path, other: str | None = None, resumed: bool = False) -> None:
+    """Adds `other` to the runs of this driver that shared the machine with the run at `root`,
+    kept in root/sharing.json (an empty list: none did; a resumed run adds to its record). A
+    run resumed without a record (an older driver's) is marked incomplete; other keys of the
+    record, such as a note on how it was made, are kept."""
     path = root / SHARING
-    keys = set(json.loads(path.read_text())["shared_with"]) if path.is_file() else set()
-    path.write_text(json.dumps({"shared_with": sorted(keys | ({other} if other else set()))}))
+    record = json.loads(path.read_text()) if path.is_file() else {"shared_with": []}
+    if resumed and not path.is_file():
+        record["complete"] = False
+    record["shared_with"] = sorted(set(record["shared_with"]) | ({other} if other else set()))
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record) + "\n")
+    os.replace(tmp, path)  # a reader never sees half a file
 
 
 def command(run: dict, root: Path, args) -> list[str]:
@@ -181,7 +188,7 @@ def train_all(runs: list[dict], out: Path, args) -> None:
             for other, other_root, _ in running:  # they share the machine from now on
                 note_sharing(other_root, run["key"])
                 note_sharing(root, other["key"])
-            note_sharing(root)
+            note_sharing(root, resumed=state == "partial")
             running.append((run, root, proc))
         time.sleep(0.2 if args.jobs == 1 else 5.0)
         for item in [r for r in running if r[2].poll() is not None]:
@@ -199,7 +206,7 @@ def read_run(run_dir: Path) -> list[dict]:
     """Per seed: final success, curves and the installer's totals, from one run directory."""
     lines = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines() if x]
     sharing = run_dir.parent / SHARING
-    shared = json.loads(sharing.read_text())["shared_with"] if sharing.is_file() else None
+    shared = json.loads(sharing.read_text()) if sharing.is_file() else None
     final = json.loads((run_dir / "final_eval.json").read_text())
     dt = yaml.safe_load((run_dir / "config.yaml").read_text())["env"]["control_dt"]
     card = _card(final.get("machine", {}).get("device"))
@@ -229,7 +236,7 @@ def read_run(run_dir: Path) -> list[dict]:
                         if k.startswith("eval/hazard_episodes/")},
             "env_steps": max((m["step"] for m in mine), default=0),
             "wall_min": max((m.get("time/elapsed_s", 0.0) for m in mine), default=0.0) / 60,
-            "shared_with": shared,  # the other runs on the machine while it ran (None: unknown)
+            "sharing": shared,  # sharing.json: the driver's other runs beside it (None: unknown)
             "steps_to_target": reached[0][0] if reached else None,
             "min_to_target": reached[0][1] / 60 if reached else None,
             "takeover_min": online[-1].get("installer/cumulative_takeover_min") if online else None,
@@ -366,10 +373,15 @@ def _hazards(seeds: list[dict]) -> str:
     return f"{share('excess_wedge'):.1%} / {share('excess_force'):.1%}"
 
 
-def _shared(keys: list[str] | None) -> str:
-    if keys is None:
+def _shared(record: dict | None) -> str:
+    """The report's "machine shared with" cell: method/setting of each run beside this one."""
+    if record is None:
         return "not recorded"
-    return ", ".join("/".join(k.split("/")[:2]) for k in keys) or "none"
+    names = dict.fromkeys("/".join(k.split("/")[:2]) for k in record["shared_with"])
+    text = ", ".join(names) or "none"
+    if record.get("complete") is False:
+        return f"{text} (since its resumption; before: not recorded)"
+    return f"{text} (recorded afterwards)" if "recorded" in record else text
 
 
 def write_report(table: dict, out: Path, args) -> str:
@@ -390,8 +402,9 @@ def write_report(table: dict, out: Path, args) -> str:
         "Held-out hazards: the share of held-out episodes, seated or not, with a step of the "
         "installer's excess-wedge hazard (a loaded panel tilted inside the opening) and of its "
         "excess-force hazard (a buck surface pushed too hard; `iil_jax/installer/predicates.py`)."
-        + " A run's wall minutes are its own only where no other run shared its machine (the "
-        "last column of the list of every run).",
+        + " A run's wall minutes are its own only where no other run shared its machine: the "
+        "last column of the list of every run names the runs of this driver beside it (any "
+        "other work on the machine is not seen).",
         "",
         "| method | best setting | card | seeds | success (95% CI) | paper | after BC | "
         "seeds >= 90% at the end | env steps to 90% | min to 90% | takeover min | "
@@ -491,7 +504,7 @@ def write_report(table: dict, out: Path, args) -> str:
                 lines.append(
                     f"| {method} | {setting} | {sets} | {s['seed']} | {100 * s['success']:.1f}% | "
                     f"{s['env_steps']:,} | {s['card']} | {s['wall_min']:.1f} | {s['run']} | "
-                    f"{_shared(s.get('shared_with'))} |"
+                    f"{_shared(s.get('sharing'))} |"
                 )
     text = "\n".join(lines) + "\n"
     (out / "table2.md").write_text(text)

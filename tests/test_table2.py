@@ -111,9 +111,31 @@ def test_runs_side_by_side_that_fail_are_all_tried_and_named(tmp_path, capsys):
         ("qc_fql/utd200/seed0", "bc/demos/seed0"),
     ):
         record = json.loads((tmp_path / "runs" / key / table2.SHARING).read_text())
-        assert record["shared_with"] == [other]
-    assert table2._shared([]) == "none" and table2._shared(None) == "not recorded"
-    assert table2._shared(["bc/demos/seed0"]) == "bc/demos"
+        assert record == {"shared_with": [other]}
+
+
+def test_the_sharing_record_adds_neighbours_and_says_what_it_does_not_know(tmp_path):
+    table2.note_sharing(tmp_path)
+    assert table2._shared(json.loads((tmp_path / table2.SHARING).read_text())) == "none"
+    table2.note_sharing(tmp_path, "qc_fql/utd200/seed0")
+    table2.note_sharing(tmp_path, "qc_fql/utd200/seed1")  # one setting's runs: named once
+    record = json.loads((tmp_path / table2.SHARING).read_text())
+    assert record == {"shared_with": ["qc_fql/utd200/seed0", "qc_fql/utd200/seed1"]}
+    assert table2._shared(record) == "qc_fql/utd200"
+    assert table2._shared(None) == "not recorded"
+    older = tmp_path / "older"  # resumed from an older driver's run, which kept no record
+    older.mkdir()
+    table2.note_sharing(older, resumed=True)
+    table2.note_sharing(older, "bc/demos/seed0")
+    assert "before: not recorded" in table2._shared(
+        json.loads((older / table2.SHARING).read_text())
+    )
+    made = {"shared_with": [], "recorded": "afterwards, from the start times"}
+    (older / table2.SHARING).write_text(json.dumps(made))
+    table2.note_sharing(older, "bc/demos/seed0")  # keeps the note on how it was made
+    assert table2._shared(json.loads((older / table2.SHARING).read_text())) == (
+        "bc/demos (recorded afterwards)"
+    )
 
 
 @pytest.mark.slow  # three tiny training processes (18 min on 2 shared CPU cores, compilation)
