@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -211,3 +213,40 @@ def test_updates_crop_inside_jit_with_the_agents_rng():
         agent = cls.create(jax.random.key(1), batch["observations"], ACT_DIM, config)
         stepped, _ = update(agent, batch)
         assert not jnp.array_equal(jax.random.key_data(stepped.rng), jax.random.key_data(agent.rng))
+
+
+@SLOW
+@pytest.mark.parametrize("name", ["sac", "flow_bc"])  # QC-FQL's: tests/test_qc_fql.py
+def test_a_frozen_backbone_stays_as_it_was_in_every_agent(name):
+    """`encoder.freeze_backbone` in SAC (actor and critic encoders) and BC: updates leave every
+    online ResNet weight exactly as it was, and a target critic's copy equal up to rounding."""
+    cls, config, horizon = AGENTS[name](PAD)
+    frozen = dataclasses.replace(ENCODER, freeze_backbone=True)
+    if name == "flow_bc":
+        config = dataclasses.replace(
+            config, policy=dataclasses.replace(config.policy, encoder=frozen)
+        )
+    else:
+        config = dataclasses.replace(config, encoder=frozen)
+    agent = cls.create(jax.random.key(1), pixel_obs(jax.random.key(0), 1), ACT_DIM, config)
+    update = jax.jit(lambda a, b: a.update(b))
+    after = agent
+    for i in range(2):
+        after, _ = update(after, pixel_batch(jax.random.key(10 + i), 4, horizon))
+
+    def backbone(tree):
+        flat = jax.tree_util.tree_flatten_with_path(tree)[0]
+        return {
+            jax.tree_util.keystr(p): v for p, v in flat if "backbone" in jax.tree_util.keystr(p)
+        }
+
+    old, new = backbone(agent), backbone(after)
+    assert len(old) > 0 and old.keys() == new.keys()
+    for path, value in old.items():
+        if "target" in path:
+            np.testing.assert_allclose(new[path], value, rtol=1e-6, atol=1e-7, err_msg=path)
+        else:
+            np.testing.assert_array_equal(new[path], value, err_msg=path)
+    heads = lambda tree: [v for p, v in jax.tree_util.tree_flatten_with_path(tree)[0]
+                          if "fusion" in jax.tree_util.keystr(p)]  # fmt: skip
+    assert any(not np.array_equal(a, b) for a, b in zip(heads(agent), heads(after), strict=True))
