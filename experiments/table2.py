@@ -185,10 +185,11 @@ def train_all(runs: list[dict], out: Path, args) -> None:
             log = (root / "train.log").open("a")
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
             log.close()  # the child holds its own descriptor
+            # first its own record, so a resumed run without one is marked before others add
+            note_sharing(root, resumed=state == "partial")
             for other, other_root, _ in running:  # they share the machine from now on
                 note_sharing(other_root, run["key"])
                 note_sharing(root, other["key"])
-            note_sharing(root, resumed=state == "partial")
             running.append((run, root, proc))
         time.sleep(0.2 if args.jobs == 1 else 5.0)
         for item in [r for r in running if r[2].poll() is not None]:
