@@ -156,3 +156,24 @@ def test_a_result_records_its_card_and_software():
     assert record["jax"] == jax.__version__ and record["python"].startswith("3.")
     assert set(outputs.STACK) <= set(record)
     assert record["mujoco-mjx"] is not None  # a core dependency; warp-lang may be absent
+
+
+def test_plot_runs_reads_a_runs_curve_and_where_its_time_went(tmp_path):
+    """`experiments/plot_runs.py` on the committed H200 pixel run: the numbers RESULTS.md gives
+    for it (168 s of demonstrations, 4.2 s per steady epoch's updates, 48.4% at 13.7 min)."""
+    from tests._experiments import load
+
+    metrics = "experiments/results/train_qc_fql_pixels_warp_h200_metrics.jsonl"
+    runs = load("plot_runs").main(
+        [f"h200={metrics}", "--target", "0.4", "--out", f"{tmp_path}/c.png"]
+    )
+    run = runs["h200"]
+    assert [round(e["success"], 3) for e in run["evaluations"]][-1] == 0.484
+    assert run["reached"]["stage"] == "final" and round(run["reached"]["minutes"], 1) == 13.7
+    t = run["time"]
+    assert round(t["stage I demonstrations"]) == 168 and round(t["steady_update_s"], 1) == 4.2
+    parts = sum(
+        v for k, v in t.items() if k not in ("total",) and not k.startswith(("steady", "online_"))
+    )
+    assert math.isclose(parts, t["total"])
+    assert (tmp_path / "c.png").stat().st_size > 0 and (tmp_path / "c.json").is_file()
