@@ -17,7 +17,7 @@ target. The encoder's weights go to `--out` (msgpack; a run loads them with
 Usage::
 
     python experiments/pretrain_encoder.py --impl warp --worlds 256 --steps 600 --every 4 \\
-        --train-steps 3000 --out assets/encoders/resnet10_pose.msgpack
+        --train-steps 3000 --store-dtype bfloat16 --out assets/encoders/resnet10_pose.msgpack
     python experiments/pretrain_encoder.py --worlds 2 --steps 8 --every 2 --train-steps 4 \\
         --batch 4 --set agent.encoder.stage_widths=[8] --out enc_smoke.msgpack   # CPU smoke
 """
@@ -67,6 +67,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="encoder file to write (msgpack)")
+    p.add_argument(
+        "--store-dtype",
+        default="float32",
+        choices=("float32", "bfloat16"),
+        help="dtype of the weights in the file (bfloat16: half the size, to ship it)",
+    )
     args = p.parse_args(argv)
     if args.every < 1 or args.steps < args.every or args.worlds < 2:
         p.error("need --every >= 1, --steps >= --every and --worlds >= 2")
@@ -210,7 +216,7 @@ def main(argv: list[str] | None = None) -> dict:
         "args": vars(args),
         "machine": outputs.machine(),
     }
-    save_encoder(args.out, params["obs_encoder"], meta)
+    save_encoder(args.out, params["obs_encoder"], meta, args.store_dtype)
     print(f"wrote {args.out} (load it with agent.encoder.init_from={args.out})")
     return meta
 

@@ -4,6 +4,8 @@ clear errors for a missing or misfitting file, and the pretraining script end to
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -70,6 +72,25 @@ def test_every_encoder_of_the_agent_starts_from_the_file(kind, encoder_file):
     # what acts reads the file's weights too
     standalone = inner.standalone_params("actor") if kind != "sac" else inner.params["actor"]
     jax.tree.map(np.testing.assert_array_equal, standalone["obs_encoder"], params)
+
+
+def test_a_bfloat16_file_is_half_the_size_and_loads_as_float32(encoder_file, tmp_path):
+    """A file stored in bf16 (to ship it) gives the agent float32 weights equal to the file's
+    rounded ones."""
+    path, params = encoder_file
+    small = save_encoder(tmp_path / "bf16.msgpack", params, {"note": "t"}, dtype="bfloat16")
+    assert small.stat().st_size < 0.55 * path.stat().st_size
+    assert json.loads(Path(f"{small}.json").read_text())["stored_dtype"] == "bfloat16"
+    encoder = dataclasses.replace(TINY, init_from=str(small))
+    cfg = QCFQLConfig(actor_hidden_dims=(8,), critic_hidden_dims=(8,), horizon=2, encoder=encoder)
+    agent = QCFQLAgent.create(jax.random.key(0), OBS, 7, cfg).with_pretrained_encoder()
+    rounded = jax.tree.map(lambda x: np.asarray(x, jnp.bfloat16).astype(np.float32), params)
+    for keys in agent.encoder_paths:
+        loaded = _at(agent, keys)
+        assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(loaded))
+        jax.tree.map(np.testing.assert_array_equal, loaded, rounded)
+    with pytest.raises(ValueError, match="got 'float16'"):
+        save_encoder(tmp_path / "f16.msgpack", params, {}, dtype="float16")
 
 
 def test_a_file_that_does_not_fit_is_named(encoder_file, tmp_path):

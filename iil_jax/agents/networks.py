@@ -280,13 +280,23 @@ class PixelEncoder(nn.Module):
 # ----------------------------------------------------------------------------------------------
 
 
-def save_encoder(path: str | Path, params: Any, meta: Mapping[str, Any]) -> Path:
+def save_encoder(
+    path: str | Path, params: Any, meta: Mapping[str, Any], dtype: str = "float32"
+) -> Path:
     """Write an :class:`ObsEncoder`'s parameters to ``path`` (msgpack) and ``meta`` (what it was
-    trained on, its encoder config) to ``path`` + ``.json``. Returns ``path``."""
+    trained on, its encoder config) to ``path`` + ``.json``. Returns ``path``.
+
+    ``dtype="bfloat16"`` stores the weights in half the bytes (a file small enough to ship); a
+    run casts them back to its own float32 parameters when it loads them (`with_encoder`)."""
+    if dtype not in COMPUTE_DTYPES:
+        raise ValueError(
+            f"encoder file dtype must be one of {sorted(COMPUTE_DTYPES)}, got {dtype!r}"
+        )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(serialization.msgpack_serialize(jax.tree.map(np.asarray, params)))
-    Path(f"{path}.json").write_text(json.dumps(dict(meta), indent=1) + "\n")
+    stored = jax.tree.map(lambda x: np.asarray(x, COMPUTE_DTYPES[dtype]), params)
+    path.write_bytes(serialization.msgpack_serialize(stored))
+    Path(f"{path}.json").write_text(json.dumps({**meta, "stored_dtype": dtype}, indent=1) + "\n")
     return path
 
 
