@@ -36,7 +36,13 @@ import optax
 
 from iil_jax import config as config_lib
 from iil_jax import outputs
-from iil_jax.agents.networks import EncoderConfig, ObsEncoder, augment_observations, save_encoder
+from iil_jax.agents.networks import (
+    COMPUTE_DTYPES,
+    EncoderConfig,
+    ObsEncoder,
+    augment_observations,
+    save_encoder,
+)
 from iil_jax.envs import BatchEnv, WindowInsertionEnv
 from iil_jax.installer import judge
 from iil_jax.installer.config import HUMAN_AIM
@@ -70,7 +76,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--store-dtype",
         default="float32",
-        choices=("float32", "bfloat16"),
+        choices=sorted(COMPUTE_DTYPES),
         help="dtype of the weights in the file (bfloat16: half the size, to ship it)",
     )
     args = p.parse_args(argv)
