@@ -1,6 +1,8 @@
 # Ours (full) from pixels: QC-FQL (h = 10) with installer control sharing, the policy seeing the
 # wrist and side cameras (128x128 RGB) plus the 18-D proprio through the ResNet-10 encoder, with
-# random-crop augmentation (agent.augment_pad). GPU scale: one H100, about an hour.
+# random-crop augmentation (agent.augment_pad). One encoder, shared by teacher, student and
+# critic, computes in bfloat16. GPU scale: one H200 reached 99.2% held out (128 episodes) at
+# 10.2 min of launch, compilation included (experiments/RESULTS.md, issue 19).
 #
 # Memory. One pixel observation is ~96 KiB (98,376 bytes: two 128x128x3 uint8 images + 18 float32),
 # stored once per step (next frames are not duplicated; README, Pixel observations):
@@ -17,10 +19,10 @@ train:
   warmup_steps: 5120            # one epoch of 256 worlds x 20 steps
   online_steps: 1000000
   steps_per_epoch: 20
-  updates_per_epoch: 100        # UTD 100 / (256 x 20) ~ 0.02: pixel updates cost far more than state
+  updates_per_epoch: 300        # UTD 300 / (256 x 20) ~ 0.06; 3.5 s of updates per 1.3 s of collection
   buffer_capacity: 200000       # see Memory above
   checkpoint_buffer: false      # a ~20 GB buffer per checkpoint would fill the disk
-  eval_every: 10
+  eval_every: 15                # an evaluation (128 rendered episodes) costs about 4 epochs
   eval_episodes: 128            # rendered too: kept smaller than the state config's 256
   time_limit_min: 60            # the issue's budget: checkpoint and final eval after an hour
 env:
@@ -29,3 +31,6 @@ env:
 agent:
   horizon: 10
   augment_pad: 4                # DrQ / HIL-SERL: 4 px edge padding, per-sample random crop
+  encoder:
+    shared: true                # one forward per observation instead of five: 2.58x per update
+    dtype: bfloat16             # the backbone's compute; parameters stay float32: 1.38x more

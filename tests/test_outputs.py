@@ -177,3 +177,22 @@ def test_plot_runs_reads_a_runs_curve_and_where_its_time_went(tmp_path):
     )
     assert math.isclose(parts, t["total"])
     assert (tmp_path / "c.png").stat().st_size > 0 and (tmp_path / "c.json").is_file()
+
+
+def test_the_committed_fast_pixel_run_reads_as_results_md_reports_it(tmp_path):
+    """The headline pixel run (H200, 2026-12-24): first evaluation at or above 90% is 99.2% at
+    10.2 min, 11.5 ms per update in a steady epoch, and the installer's share of steps falls."""
+    import json
+
+    from tests._experiments import load
+
+    metrics = "experiments/results/train_qc_fql_pixels_fast_warp_h200_metrics.jsonl"
+    run = load("plot_runs").main([f"fast={metrics}", "--out", f"{tmp_path}/c.png"])["fast"]
+    reached = run["reached"]
+    assert round(reached["success"], 3) == 0.992 and round(reached["minutes"], 1) == 10.2
+    assert reached["env_steps"] == 235_520 and reached["episodes"] == 128
+    assert round(run["time"]["steady_update_s"] / 300 * 1e3, 1) == 11.5
+    rows = [json.loads(line) for line in open(metrics)]
+    share = [r["installer/intervention_rate"] for r in rows if "installer/intervention_rate" in r]
+    assert max(share) > 0.15 and share[-1] < 0.005
+

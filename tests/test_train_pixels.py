@@ -62,6 +62,30 @@ def test_pixel_config_loads_and_its_buffer_fits_an_h100():
     assert 2 * size < 42e9, size
 
 
+def test_the_pixel_config_is_the_one_its_headline_run_measured():
+    """RESULTS.md's pixel figure (99.2% at 10.2 min, H200) ran `configs/qc_fql_pixels.yaml` with
+    `env.impl=warp` and a time limit: every key the run recorded must still resolve to its value,
+    or the figure no longer describes the config (keys added since are not in the record)."""
+    import dataclasses
+
+    import yaml
+
+    recorded = yaml.safe_load(
+        open("experiments/results/train_qc_fql_pixels_fast_warp_h200_config.yaml")
+    )
+    cfg = config_lib.load_config(
+        "configs/qc_fql_pixels.yaml", ["env.impl=warp", "train.time_limit_min=22"]
+    )
+
+    def differing(saved, now, at=""):
+        if isinstance(saved, dict):
+            return [d for k, v in saved.items() for d in differing(v, now[k], f"{at}.{k}")]
+        same = list(saved) == list(now) if isinstance(saved, list) else saved == now
+        return [] if same else [(at, saved, now)]
+
+    assert differing(recorded, dataclasses.asdict(cfg)) == []
+
+
 @pytest.mark.slow  # ~21 min on 2 shared CPU cores: MJX and the ray caster in every program
 def test_tiny_pixel_run_of_the_full_method_writes_every_output(tmp_path):
     """configs/qc_fql_pixels.yaml shrunk: uint8 cameras into the buffer, random crops and the
