@@ -2,9 +2,10 @@
 one at a time at their first calls (`train.compile_workers`).
 
 Each run is a fresh ``python -m iil_jax.train`` process with no persistent compilation cache
-(`--no-compile-cache`), so every program compiles, as on a fresh machine. Per run it reports
-the process wall-clock, the setup time (from launch to the end of the first online epoch, the
-first one that runs no new program) and the `time/` fields of the compile row and of Stage I.
+(`--no-compile-cache`) and an empty Warp kernel cache of its own, so every program and every
+Warp kernel compiles, as on a fresh machine. Per run it reports the process wall-clock, the
+setup time (from launch to the end of the first online epoch, the first one that runs no new
+program) and the `time/` fields of the compile row and of Stage I.
 The runs of one call alternate between the worker counts, repeat by repeat, so that a drift of
 the machine's load falls on both.
 
@@ -27,7 +28,8 @@ def run(config: str, workers: int, runs: Path, sets: list[str]) -> dict:
     """One training process with `workers` compile threads: its wall-clock and time rows."""
     args = ["--config", config, "--no-compile-cache", "--set",
             f"train.compile_workers={workers}", *sets]  # fmt: skip
-    rows, wall = _train_process.train(args, runs)
+    kernels = tempfile.mkdtemp(dir=runs)  # Warp's kernels compile at their first launch
+    rows, wall = _train_process.train(args, runs, env={"WARP_CACHE_PATH": kernels})
     times = {}  # the first seed's
     for row in rows:
         if row["stage"] in ("compile", "demos", "bc", "after_bc", "final") and not times.get(

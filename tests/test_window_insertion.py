@@ -428,3 +428,27 @@ def test_warp_reports_each_step_whose_solver_stops_at_its_limit_and_prints_nothi
     # at rest one iteration converges, so the stale flag was cleared; moving, it does not
     assert hits[0] == [0.0, 0.0] and hits[-1] == [1.0, 1.0]
     assert "solver iterations limit" not in capfd.readouterr().out
+
+
+@pytest.mark.slow  # Warp's kernels compile for the CPU (about 40 s on 2 cores, once per machine)
+def test_warp_kernels_built_ahead_are_all_that_a_reset_and_a_step_launch():
+    """`build_warp_kernels` (a run calls it beside XLA's compilation) loads every Warp module
+    the env's batched reset and step use: afterwards they load none, where before the first
+    physics program built them one after another (87 s on a fresh H200 machine)."""
+    pytest.importorskip("warp")
+    from warp._src.context import user_modules
+
+    from iil_jax.envs import BatchEnv
+
+    def loaded():
+        return {(name, key) for name, m in user_modules.items() for key in m.execs}
+
+    env = WindowInsertionEnv(EnvConfig(impl="warp", num_envs=2))
+    env.build_warp_kernels()
+    ahead = loaded()
+    assert any("smooth" in name for name, _ in ahead) and len(ahead) > 20
+    batch = BatchEnv(env, 2)
+    state = jax.jit(batch.reset)(jax.random.key(0))
+    state = jax.jit(batch.step)(state, jnp.tile(PUSH, (2, 1)))
+    assert np.isfinite(np.asarray(state.data.qpos)).all()
+    assert loaded() == ahead

@@ -115,6 +115,26 @@ class WindowInsertionEnv:
         self._jit_step = jax.jit(self._step, static_argnames="images")
         self._jit_arm_dynamics = jax.jit(self._arm_dynamics)
 
+    def build_warp_kernels(self) -> None:
+        """impl=warp: one world's `mjx.forward` and `mjx.step` on this env's stepping model, run
+        once so that Warp compiles every kernel module a reset and a step launch now. Warp
+        compiles a module at its first launch, one after another on the host and outside XLA:
+        87 s at a pixel run's first physics call on a fresh H200 machine (experiments/RESULTS.md),
+        which a caller can overlap with XLA compiling its programs (`training.loop.precompile`).
+        Modules in Warp's kernel cache load in milliseconds. No-op for impl=jax."""
+        if self.cfg.impl == "jax":
+            return
+
+        def physics(friction):  # (1, n_buck): a batch of one world, vmapped as the env's are
+            def world(f):
+                m = self._world_model(f)
+                return mjx.step(m, mjx.forward(m, self._step_template))
+
+            return jax.vmap(world)(friction)
+
+        friction = self._base_friction[jnp.asarray(self.info.buck_geoms), 0]
+        jax.block_until_ready(jax.jit(physics)(friction[None]))
+
     def build_renderer(self) -> render.Renderer:
         """The ray caster, each camera culled to the geoms it can see around the insertion: at
         the staging pose, within the staging-to-seat travel plus a margin for the start noise

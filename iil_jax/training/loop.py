@@ -267,21 +267,31 @@ def compile_threads(workers: int, programs: int) -> int:
     return max(1, min(workers, programs, os.cpu_count() or 1))
 
 
-def precompile(lowered: dict[str, jax.stages.Lowered], workers: int) -> dict[str, float]:
+def precompile(
+    lowered: dict[str, jax.stages.Lowered],
+    workers: int,
+    warp_kernels: Callable[[], None] | None = None,
+) -> dict[str, float]:
     """Compiles `lowered` (`Phases.lower`) on up to `workers` threads at once, in its order;
     returns the seconds each took and the ``"wall"`` clock of them all. XLA compiles one
     program on one core and releases the GIL, so a run's half-dozen programs compile side by
-    side."""
+    side. `warp_kernels` (the env's `build_warp_kernels`) runs first, on a thread of its own,
+    as ``"warp_kernels"``: Warp compiles its modules one after another outside XLA, so that
+    serial chain overlaps the programs' compilation instead of following it."""
+    jobs = {name: low.compile for name, low in lowered.items()}
+    threads = compile_threads(workers, len(jobs))
+    if warp_kernels is not None:
+        jobs, threads = {"warp_kernels": warp_kernels, **jobs}, threads + 1
 
     def timed(item):
-        name, low = item
+        name, job = item
         t0 = time.perf_counter()
-        low.compile()
+        job()
         return name, time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    with ThreadPoolExecutor(max_workers=compile_threads(workers, len(lowered))) as pool:
-        seconds = dict(pool.map(timed, lowered.items()))
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        seconds = dict(pool.map(timed, jobs.items()))
     return {**seconds, "wall": time.perf_counter() - t0}
 
 
@@ -430,16 +440,20 @@ class _Session:
     def precompile(self, state: TrainState | None = None) -> None:
         """Compiles the programs the run will call (Stage I's too, unless resuming from
         `state`) on `train.compile_workers` threads, before any is called; logged at stage
-        "compile" (`time/lower_s`, `time/compile_s`, `time/compile_<program>_s`)."""
+        "compile" (`time/lower_s`, `time/compile_s`, `time/compile_<program>_s`; under Warp
+        also `time/compile_warp_kernels_s`)."""
         t0 = time.perf_counter()
         lowered = self.ph.lower(seed_keys(self.seeds), recorded_demos(self.cfg), state)
         t_lower = time.perf_counter() - t0
         workers = compile_threads(self.cfg.train.compile_workers, len(lowered))
+        env = self.ph.protocol.env
+        kernels = None if env.cfg.impl == "jax" else env.build_warp_kernels
         self.logger.console(
             f"compiling {len(lowered)} programs on {workers} threads "
             f"({', '.join(lowered)}; traced in {t_lower:.1f} s)"
+            + ("" if kernels is None else ", and Warp's kernels on one more")
         )
-        seconds = precompile(lowered, workers)
+        seconds = precompile(lowered, workers, kernels)
         row = {"time/lower_s": t_lower, "time/compile_s": seconds.pop("wall")}
         row.update({f"time/compile_{name}_s": s for name, s in seconds.items()})
         for seed in self.seeds:
