@@ -6,6 +6,7 @@ import importlib.util
 import math
 import struct
 import types
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -192,7 +193,6 @@ def test_the_committed_fast_pixel_run_reads_as_results_md_reports_it(tmp_path):
     assert round(reached["success"], 3) == 0.992 and round(reached["minutes"], 1) == 10.2
     assert reached["env_steps"] == 235_520 and reached["episodes"] == 128
     assert round(run["time"]["steady_update_s"] / 300 * 1e3, 1) == 11.5
-    rows = [json.loads(line) for line in open(metrics)]
+    rows = [json.loads(line) for line in Path(metrics).read_text().splitlines()]
     share = [r["installer/intervention_rate"] for r in rows if "installer/intervention_rate" in r]
     assert max(share) > 0.15 and share[-1] < 0.005
-

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -70,9 +71,8 @@ def test_the_pixel_config_is_the_one_its_headline_run_measured():
 
     import yaml
 
-    recorded = yaml.safe_load(
-        open("experiments/results/train_qc_fql_pixels_fast_warp_h200_config.yaml")
-    )
+    run = Path("experiments/results/train_qc_fql_pixels_fast_warp_h200_config.yaml")
+    recorded = yaml.safe_load(run.read_text())
     cfg = config_lib.load_config(
         "configs/qc_fql_pixels.yaml", ["env.impl=warp", "train.time_limit_min=22"]
     )
