@@ -316,6 +316,10 @@ def test_a_warp_sweep_runs_every_phase_with_the_seeds_worlds_in_one_batch(tmp_pa
     assert len(losses) >= 4 and np.isfinite(losses).all()  # 2 online epochs of 2 seeds
     limits = [r["env/solver_iteration_limit"] for r in rows if r["stage"] == "online"]
     assert len(limits) >= 4 and all(0.0 <= v <= 1.0 for v in limits)  # logged per epoch
+    # Warp's kernels were built beside the programs' compilation, before Stage I
+    logged = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    built = [r["time/compile_warp_kernels_s"] for r in logged if r["stage"] == "compile"]
+    assert len(built) == 2 and min(built) > 0  # one compile row per seed
     # shapes only: run, Stage I would still be computing at exit, where tearing down JAX's CPU
     # client under it can hang the interpreter
     state, _ = jax.eval_shape(loop.compile_phases(cfg, 2).init, loop.seed_keys((0, 1)))
