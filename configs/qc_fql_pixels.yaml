@@ -2,7 +2,7 @@
 # wrist and side cameras (128x128 RGB) plus the 18-D proprio through the ResNet-10 encoder, with
 # random-crop augmentation (agent.augment_pad). One encoder, shared by teacher, student and
 # critic, computes in bfloat16. GPU scale: one H200 reached 99.2% held out (128 episodes) at
-# 10.2 min of launch, compilation included (experiments/RESULTS.md, issue 19).
+# 10.2 min of launch, compilation included (pixels, 20 demos, seed 0; experiments/RESULTS.md).
 #
 # Memory. One pixel observation is ~96 KiB (98,376 bytes: two 128x128x3 uint8 images + 18 float32),
 # stored once per step (next frames are not duplicated; README, Pixel observations):
