@@ -61,7 +61,7 @@ def child_lower(variant: str, config: str, seeds: int, sets: list[str]) -> dict:
     cfg = config_lib.load_config(resources.config_path(config), sets)
     phases = loop.compile_phases(cfg, seeds)
     t0 = time.perf_counter()
-    lowered = phases.lower(loop.seed_keys(tuple(range(seeds))), loop.recorded_demos(cfg), None)
+    lowered = dict(phases.lower(loop.seed_keys(tuple(range(seeds))), loop.recorded_demos(cfg)))
     return {"lower_s": time.perf_counter() - t0, "programs": list(lowered), "traces": traces}
 
 

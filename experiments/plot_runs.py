@@ -50,7 +50,10 @@ def breakdown(rows: list[dict]) -> dict[str, float]:
     total = lambda key, stages: sum(r.get(key, 0.0) for r in rows if r["stage"] in stages)
     online = [r for r in rows if r["stage"] == "online" and "time/collect_s" in r]
     parts = {
-        "compile": total("time/lower_s", {"compile"}) + total("time/compile_s", {"compile"}),
+        # tracing overlaps compilation since 2026-12-24 (`time/trace_and_compile_s`); before,
+        # it came first (`time/lower_s`, then `time/compile_s`)
+        "compile": total("time/trace_and_compile_s", {"compile"})
+        or total("time/lower_s", {"compile"}) + total("time/compile_s", {"compile"}),
         "stage I demonstrations": total("time/demos_s", {"demos"}),
         "stage I BC": total("time/bc_s", {"bc"}),
         "evaluations": sum(r.get("time/eval_s", 0.0) for r in rows),

@@ -65,8 +65,8 @@ def _protocol_run(devices: int, *extra: str) -> tuple[loop.Phases, object, dict]
     then 5 BC steps and an online update."""
     ph = loop.compile_phases(_cfg(devices, *extra))
     # compiled ahead for the layouts the specs give, as a run does (`train.compile_workers`)
-    lowered = ph.lower(loop.seed_keys((0,)))
-    loop.precompile({k: lowered[k] for k in ("demos", "init", "collect")}, workers=2)
+    lowered = dict(ph.lower(loop.seed_keys((0,))))
+    loop.precompile([(k, lowered[k]) for k in ("demos", "init", "collect")], workers=2)
     with compiled_programs() as compiled:
         state, stats = ph.init(loop.seed_keys((0,)))
         records = []

@@ -8,6 +8,7 @@ import json
 import logging
 import math
 import re
+import threading
 from pathlib import Path
 
 import jax
@@ -153,17 +154,17 @@ def _stand_in(abstract):
 
 
 def test_programs_compiled_ahead_are_the_ones_the_run_calls():
-    """`train.compile_workers`: the run's programs, lowered and compiled side by side before
-    Stage I, are those its calls then find in jit's cache (shapes, static arguments and weak
+    """`train.compile_workers`: the run's programs, traced, lowered and compiled side by side
+    before Stage I, are those its calls then find in jit's cache (shapes, static arguments and weak
     types as the run passes them), so nothing compiles twice."""
     cfg = config_lib.load_config(None, [*TINY, "train.warmup_updates=critic", "train.seed=7"])
     ph = loop.compile_phases(cfg)
-    lowered = ph.lower(loop.seed_keys((7,)))
-    names = {"demos", "init", "update_bc", "collect", "update_online", "update_critic"}
-    assert set(lowered) == names | {"evaluate"}
+    lowered = dict(ph.lower(loop.seed_keys((7,))))
+    names = ["demos", "init", "collect", "evaluate", "update_bc", "update_online"]
+    assert list(lowered) == [*names, "update_critic"]  # the physics first: they compile longest
     updates = {k: lowered[k] for k in ("update_bc", "update_online", "update_critic")}
-    seconds = loop.precompile(updates, workers=2)
-    assert set(seconds) == set(updates) | {"wall"}
+    seconds = loop.precompile(updates.items(), workers=2)
+    assert set(seconds) == set(updates) | {"trace", "wall"}
     state = _stand_in(loop.abstract_state(cfg))
     with compiled_programs() as compiled:
         for n, mode in ((cfg.train.bc_steps, "bc"), (5, "online"), (5, "critic")):
@@ -172,6 +173,31 @@ def test_programs_compiled_ahead_are_the_ones_the_run_calls():
     with compiled_programs() as compiled:  # the check sees a compilation where there is one
         ph.update(state, 1, "bc")
     assert "update_placed" in compiled
+
+
+def test_precompile_compiles_each_program_while_the_next_is_traced():
+    """`precompile` starts a program's compilation as soon as `lowered` yields it, before it
+    draws the next (tracing is Python on the calling thread; on a pixel run it was 50 s spent
+    before any compilation began)."""
+    started = threading.Event()
+
+    class Recorded:
+        def __init__(self, lowered):
+            self.lowered = lowered
+
+        def compile(self):
+            started.set()
+            return self.lowered.compile()
+
+    def programs():
+        yield "first", Recorded(jax.jit(lambda x: jnp.sin(x) @ x).lower(jnp.ones((8, 8))))
+        # still "tracing" the second: the first must already be compiling
+        assert started.wait(timeout=60.0), "the first program waited for the second's tracing"
+        yield "second", Recorded(jax.jit(lambda x: x * 2.0).lower(jnp.ones(3)))
+
+    seconds = loop.precompile(programs(), workers=2)
+    assert set(seconds) == {"first", "second", "trace", "wall"}
+    assert seconds["trace"] <= seconds["wall"]
 
 
 def _assert_rows_equal(a, b, rtol=0.0, atol=0.0, learner_rtol=None):

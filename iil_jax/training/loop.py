@@ -18,7 +18,7 @@ import functools
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -48,9 +48,9 @@ class Phases:
     update: Callable[[TrainState, int, str], tuple[TrainState, dict]]  # (state, n, mode)
     evaluate: Callable[..., dict]  # (agent, key, init=None) -> per-episode outputs
     empty_online: Callable[[TrainState], Any]  # a fresh online buffer for the state's worlds
-    # (seed keys, demos=None, state=None) -> {name: jax.stages.Lowered}: the programs a run
-    # calls, lowered for its shapes (`precompile`)
-    lower: Callable[..., dict[str, jax.stages.Lowered]] | None = None
+    # (seed keys, demos=None, state=None) -> (name, jax.stages.Lowered) pairs, one at a time:
+    # the programs a run calls, lowered for its shapes (`precompile`)
+    lower: Callable[..., Iterator[tuple[str, jax.stages.Lowered]]] | None = None
     mesh: Any = None  # the devices the worlds (one seed) or the seeds (a sweep) are split over
     state_specs: Callable[[TrainState], TrainState] | None = None  # where the state lives
 
@@ -211,20 +211,23 @@ class _Jitted:
 def _lower(
     cfg: config_lib.Config, mesh: Any, specs: Callable, jitted: _Jitted, keys: jax.Array,
     demos: Any = None, state: TrainState | None = None,
-) -> dict[str, jax.stages.Lowered]:  # fmt: skip
+) -> Iterator[tuple[str, jax.stages.Lowered]]:  # fmt: skip
     """`Phases.lower`: the programs a run of `cfg` calls, lowered for its shapes (traced, not
-    compiled): Stage I's unless `state` (a resumed one) is given, then the epochs' and the
-    evaluation's. The run's calls later find them compiled: jit's caches key on shapes,
-    dtypes (weak types included) and static arguments, not values."""
-    out = {}
-    if state is None:
+    compiled) one at a time, as (name, program) pairs: Stage I's unless `state` (a resumed
+    one) is given, then the epochs' and the evaluation's. The run's calls later find them
+    compiled: jit's caches key on shapes, dtypes (weak types included) and static arguments,
+    not values. The physics programs come first: they take longest to compile, so
+    `precompile` starts them while the learner's are still being traced."""
+    fresh = state is None
+    if fresh:
         if demos is None:
             traced = jitted.demonstrate.trace(keys)
-            out["demos"], own = traced.lower(), _abstract(traced.out_avals)
-            traced = jitted.init.trace(keys, own, True)
+            yield "demos", traced.lower()
+            traced = jitted.init.trace(keys, _abstract(traced.out_avals), True)
         else:
             traced = jitted.init.trace(keys, demos, False)
-        out["init"], state = traced.lower(), _abstract(traced.out_avals[0])
+        yield "init", traced.lower()
+        state = _abstract(traced.out_avals[0])
         if mesh is not None:  # where `place` left it, as the next call finds it
             state = jax.tree.map(
                 lambda a, s: jax.ShapeDtypeStruct(
@@ -233,24 +236,20 @@ def _lower(
                 state,
                 sharding.named(mesh, specs(state)),
             )
-        if cfg.train.bc_steps:
-            out["update_bc"] = jitted.update.lower(state, cfg.train.bc_steps, "bc")
     warm, online = epochs_of(cfg)
     if warm + online:
         carry = (state.online, state.collector, state.epoch, state.key)
         flags = jax.ShapeDtypeStruct((), bool), jax.ShapeDtypeStruct((), jnp.int32)
         steps = cfg.train.steps_per_epoch
-        out["collect"] = jitted.collect.lower(state.agent, state.offline, carry, steps, *flags)
+        yield "collect", jitted.collect.lower(state.agent, state.offline, carry, steps, *flags)
+    yield "evaluate", jitted.evaluate.lower(state.agent, jax.eval_shape(jax.random.key, 0))
     n = cfg.train.updates_per_epoch
+    if fresh and cfg.train.bc_steps:
+        yield "update_bc", jitted.update.lower(state, cfg.train.bc_steps, "bc")
     if online:
-        out["update_online"] = jitted.update.lower(state, n, "online")
+        yield "update_online", jitted.update.lower(state, n, "online")
     if warm and cfg.train.warmup_updates == "critic":
-        out["update_critic"] = jitted.update.lower(state, n, "critic")
-    out["evaluate"] = jitted.evaluate.lower(state.agent, jax.eval_shape(jax.random.key, 0))
-    # the physics programs first: they take longest to compile, so on few threads the
-    # learner's short ones fill in at the end
-    first = [k for k in ("demos", "collect", "evaluate", "init") if k in out]
-    return {k: out[k] for k in first + [k for k in out if k not in first]}
+        yield "update_critic", jitted.update.lower(state, n, "critic")
 
 
 def _abstract(avals: Any) -> Any:
@@ -261,38 +260,43 @@ def _abstract(avals: Any) -> Any:
     )
 
 
-def compile_threads(workers: int, programs: int) -> int:
-    """Threads `precompile` uses: more than the programs or the cores would only share them
-    (and hold more compilers' memory at once)."""
-    return max(1, min(workers, programs, os.cpu_count() or 1))
-
-
 def precompile(
-    lowered: dict[str, jax.stages.Lowered],
+    lowered: Iterable[tuple[str, jax.stages.Lowered]],
     workers: int,
     warp_kernels: Callable[[], None] | None = None,
 ) -> dict[str, float]:
-    """Compiles `lowered` (`Phases.lower`) on up to `workers` threads at once, in its order;
-    returns the seconds each took and the ``"wall"`` clock of them all. XLA compiles one
-    program on one core and releases the GIL, so a run's half-dozen programs compile side by
-    side. `warp_kernels` (the env's `build_warp_kernels`) runs first, on a thread of its own,
-    as ``"warp_kernels"``: Warp compiles its modules one after another outside XLA, so that
-    serial chain overlaps the programs' compilation instead of following it."""
-    jobs = {name: low.compile for name, low in lowered.items()}
-    threads = compile_threads(workers, len(jobs))
-    if warp_kernels is not None:
-        jobs, threads = {"warp_kernels": warp_kernels, **jobs}, threads + 1
+    """Compiles the (name, program) pairs of `lowered` (`Phases.lower`) on up to `workers`
+    threads at once, each as soon as it arrives, so the programs still to be traced (Python,
+    on this thread) are traced while the first ones compile (XLA, one core each, the GIL
+    released). Returns the seconds each program took to compile, ``"trace"``: the seconds
+    spent drawing programs from `lowered`, and ``"wall"``: the whole. `warp_kernels` (the
+    env's `build_warp_kernels`) runs first, on a thread of its own, as ``"warp_kernels"``:
+    Warp compiles its modules one after another outside XLA, so that serial chain overlaps
+    the programs' compilation instead of following it."""
+    threads = max(1, min(workers, os.cpu_count() or 1)) + (warp_kernels is not None)
 
-    def timed(item):
-        name, job = item
+    def timed(job):
         t0 = time.perf_counter()
         job()
-        return name, time.perf_counter() - t0
+        return time.perf_counter() - t0
 
     t0 = time.perf_counter()
+    futures, trace = {}, 0.0
+    # the pool starts a thread per job only up to `threads`: more than the programs cost none
     with ThreadPoolExecutor(max_workers=threads) as pool:
-        seconds = dict(pool.map(timed, jobs.items()))
-    return {**seconds, "wall": time.perf_counter() - t0}
+        if warp_kernels is not None:
+            futures["warp_kernels"] = pool.submit(timed, warp_kernels)
+        programs = iter(lowered)
+        while True:
+            t = time.perf_counter()
+            item = next(programs, None)
+            trace += time.perf_counter() - t
+            if item is None:
+                break
+            name, low = item
+            futures[name] = pool.submit(timed, low.compile)
+        seconds = {name: f.result() for name, f in futures.items()}
+    return {**seconds, "trace": trace, "wall": time.perf_counter() - t0}
 
 
 # ---------------------------------------------------------------------------------- helpers
@@ -438,27 +442,30 @@ class _Session:
         return state, meta["epoch"], meta["env_steps"]
 
     def precompile(self, state: TrainState | None = None) -> None:
-        """Compiles the programs the run will call (Stage I's too, unless resuming from
-        `state`) on `train.compile_workers` threads, before any is called; logged at stage
-        "compile" (`time/lower_s`, `time/compile_s`, `time/compile_<program>_s`; under Warp
+        """Traces and compiles the programs the run will call (Stage I's too, unless resuming
+        from `state`), compiling each on one of `train.compile_workers` threads as soon as it
+        is traced, before any is called; logged at stage "compile" (`time/lower_s`: the
+        tracing, `time/trace_and_compile_s`: the whole, `time/compile_<program>_s`; under Warp
         also `time/compile_warp_kernels_s`)."""
-        t0 = time.perf_counter()
-        lowered = self.ph.lower(seed_keys(self.seeds), recorded_demos(self.cfg), state)
-        t_lower = time.perf_counter() - t0
-        workers = compile_threads(self.cfg.train.compile_workers, len(lowered))
+        workers = max(1, min(self.cfg.train.compile_workers, os.cpu_count() or 1))
         env = self.ph.protocol.env
         kernels = None if env.cfg.impl == "jax" else env.build_warp_kernels
         self.logger.console(
-            f"compiling {len(lowered)} programs on {workers} threads "
-            f"({', '.join(lowered)}; traced in {t_lower:.1f} s)"
+            f"compiling the run's programs as they are traced, on {workers} threads"
             + ("" if kernels is None else ", and Warp's kernels on one more")
         )
+        lowered = self.ph.lower(seed_keys(self.seeds), recorded_demos(self.cfg), state)
         seconds = precompile(lowered, workers, kernels)
-        row = {"time/lower_s": t_lower, "time/compile_s": seconds.pop("wall")}
+        row = {"time/lower_s": seconds.pop("trace")}
+        row["time/trace_and_compile_s"] = seconds.pop("wall")
         row.update({f"time/compile_{name}_s": s for name, s in seconds.items()})
         for seed in self.seeds:
             self.logger.log(0, row, stage="compile", seed=seed)
-        self.logger.console(f"compiled in {row['time/compile_s']:.1f} s")
+        programs = [name for name in seconds if name != "warp_kernels"]
+        self.logger.console(
+            f"compiled {len(programs)} programs ({', '.join(programs)}) in "
+            f"{row['time/trace_and_compile_s']:.1f} s, {row['time/lower_s']:.1f} s of it tracing"
+        )
 
     def stage_one(self) -> TrainState:
         """Stage I: the demonstrations, then behaviour cloning; logged, evaluated, saved."""
