@@ -13,7 +13,9 @@ proprio) through the paper-sized ResNet-10 encoder with random crops, and ``--en
 compares the backbone's compute dtypes (float32, bfloat16) in one process; ``--encoder-shared
 false,true`` compares QC-FQL's encoder per network with one shared encoder, ``--encoder-freeze
 false,true`` a trained backbone with a frozen (pretrained) one, and ``--unroll-flow`` QC-FQL's
-looped and unrolled Euler teacher, in one process the same way. XLA reads
+looped and unrolled Euler teacher, and ``--scheduling concurrent,serialize`` the trainer's
+CUDA-graph scheduling of an update's kernels (`UPDATE_COMPILER_OPTIONS`) with XLA:GPU's
+default, in one process the same way. XLA reads
 ``XLA_FLAGS`` once per process, so ``--xla-flags`` runs each flag set (``;``-separated) in a
 fresh process of this script, the sets alternated ``--rounds`` times, into one JSON; a set
 that XLA rejects is reported and the others still run.
@@ -29,6 +31,8 @@ Usage::
     python experiments/bench_learner.py --pixels 128 --modes replay --encoder-freeze false,true \
         --iters 20 --capacity 20000
     python experiments/bench_learner.py --agents qc_fql --unroll-flow false,true --iters 500
+    python experiments/bench_learner.py --agents qc_fql --modes learner --iters 500 \
+        --scheduling concurrent,serialize --mlp-dtype bfloat16
     python experiments/bench_learner.py --agents qc_fql --modes learner --iters 500 --rounds 2 \
         --xla-flags "default;--xla_gpu_enable_command_buffer=" --out flags.json
 """
@@ -52,6 +56,7 @@ import jax
 import jax.numpy as jnp
 
 from iil_jax.agents import QCFQLAgent, QCFQLConfig, SACAgent, SACConfig
+from iil_jax.agents.base import UPDATE_COMPILER_OPTIONS
 from iil_jax.agents.networks import EncoderConfig
 from iil_jax.data import replay
 
@@ -91,6 +96,12 @@ def parse_args() -> argparse.Namespace:
     )
     parser.add_argument(
         "--mlp-dtype", default="float32", help="qc_fql: compute dtype of the MLPs' hidden layers"
+    )
+    parser.add_argument(
+        "--scheduling",
+        default="concurrent",
+        help="comma list: concurrent (the trainer's update programs: UPDATE_COMPILER_OPTIONS), "
+        "serialize (XLA:GPU's default order of a CUDA graph's kernels)",
     )
     parser.add_argument("--augment-pad", type=int, default=4, help="pixels: random-crop pad")
     parser.add_argument("--seed", type=int, default=0)
@@ -213,9 +224,14 @@ def make_agent(
     raise ValueError(f"unknown agent {name!r}; valid: qc_fql, sac")
 
 
-def build_run(mode: str, horizon: int, args: argparse.Namespace) -> Callable:
+SCHEDULING = {"concurrent": UPDATE_COMPILER_OPTIONS, "serialize": {
+    "xla_gpu_command_buffer_scheduling_mode": "SERIALIZE"}}  # fmt: skip
+
+
+def build_run(mode: str, horizon: int, args: argparse.Namespace, scheduling: str) -> Callable:
     """A jitted ``run(agent, buffer, key) -> (agent, last_info)`` doing ``args.iters`` scanned
-    updates. The buffer is an argument, not a closure, so it is not baked into the program."""
+    updates, compiled with `scheduling`'s options (`SCHEDULING`). The buffer is an argument,
+    not a closure, so it is not baked into the program."""
 
     def run(agent: Any, buffer: replay.ReplayBuffer, key: jax.Array) -> tuple[Any, dict]:
         key_fixed, key_steps = jax.random.split(key)
@@ -234,7 +250,7 @@ def build_run(mode: str, horizon: int, args: argparse.Namespace) -> Callable:
     # Donation lets XLA update the agent in place on accelerators; CPU ignores it noisily.
     # no donation: a fresh agent's target critic aliases its critic's buffers (Polyak starts
     # from a copy only after the first update), and XLA refuses to donate one buffer twice
-    return jax.jit(run)
+    return jax.jit(run, compiler_options=SCHEDULING[scheduling])
 
 
 def time_calls(
@@ -281,12 +297,15 @@ def main() -> None:
     freezes = args.encoder_freeze.split(",") if args.pixels else ["false"]
     if bad := [u for u in freezes if u not in ("false", "true")]:
         raise SystemExit(f"--encoder-freeze: {bad[0]!r} is not one of false, true")
+    schedulings = args.scheduling.split(",")
+    if bad := [u for u in schedulings if u not in SCHEDULING]:
+        raise SystemExit(f"--scheduling: {bad[0]!r} is not one of {', '.join(SCHEDULING)}")
     key_buffer, key_agent, key_run = jax.random.split(jax.random.key(args.seed), 3)
     buffer = random_buffer(key_buffer, args)
     example_obs = jax.tree.map(lambda x: x[:1], random_obs(key_buffer, (1,), args))
     header = (
         f"{'agent':<8} {'h':>3} {'mode':<8} {'dtype':<9} {'shared':<6} {'frozen':<6} "
-        f"{'unroll':<7} "
+        f"{'unroll':<7} {'schedule':<10} "
         f"{'updates/s':>10} {'ms/update':>10} {'warmup s':>9}"
     )
     print(header)
@@ -298,23 +317,26 @@ def main() -> None:
                 raise ValueError(f"unknown mode {mode!r}; valid: learner, replay")
             qc = name == "qc_fql"
             variants = itertools.product(
-                dtypes, shareds if qc else ["false"], freezes, unrolls if qc else ["-"]
-            )
-            for dtype, shared, frozen, unroll in variants:
+                dtypes, shareds if qc else ["false"], freezes, unrolls if qc else ["-"],
+                schedulings,
+            )  # fmt: skip
+            for dtype, shared, frozen, unroll, scheduling in variants:
                 agent, horizon = make_agent(
                     name, key_agent, example_obs, args, (dtype, shared, frozen, unroll)
                 )
-                run = build_run(mode, horizon, args)
+                run = build_run(mode, horizon, args, scheduling)
                 warmup, times = time_calls(run, agent, buffer, key_run, args.repeats)
                 per_call = statistics.median(times)
                 rate = args.iters / per_call
                 print(
                     f"{name:<8} {horizon:>3} {mode:<8} {dtype:<9} {shared:<6} {frozen:<6} "
-                    f"{unroll:<7} {rate:>10.1f} {1e3 * per_call / args.iters:>10.2f} {warmup:>9.1f}"
+                    f"{unroll:<7} {scheduling:<10} {rate:>10.1f} "
+                    f"{1e3 * per_call / args.iters:>10.2f} {warmup:>9.1f}"
                 )
                 rows.append(
                     {"agent": name, "horizon": horizon, "mode": mode, "encoder_dtype": dtype,
                      "encoder_shared": shared, "encoder_frozen": frozen, "unroll_flow": unroll,
+                     "scheduling": scheduling,
                      "updates_per_s": rate,
                      "ms_per_update": 1e3 * per_call / args.iters, "warmup_s": warmup,
                      "call_s": times}

@@ -29,6 +29,7 @@ import numpy as np
 
 from iil_jax import checkpoint, sharding
 from iil_jax import config as config_lib
+from iil_jax.agents.base import UPDATE_COMPILER_OPTIONS
 from iil_jax.envs.mjx_data import shared_leaves
 from iil_jax.envs.wrappers import resolve_batch_mode
 from iil_jax.outputs import RunLogger
@@ -130,7 +131,9 @@ def compile_phases(cfg: config_lib.Config, num_seeds: int = 1) -> Phases:
     # the online buffer and the collector are donated: a collection epoch updates them in place
     # instead of holding two copies (the buffer can be tens of GB with pixels)
     collect_jit = jax.jit(collect_placed, static_argnums=3, donate_argnums=2)
-    update_jit = jax.jit(update_placed, static_argnums=(1, 2))
+    update_jit = jax.jit(
+        update_placed, static_argnums=(1, 2), compiler_options=UPDATE_COMPILER_OPTIONS
+    )
 
     def collect_state(state: TrainState, steps: int, share_on, active):
         carry = (state.online, state.collector, state.epoch, state.key)
