@@ -13,7 +13,7 @@ proprio) through the paper-sized ResNet-10 encoder with random crops, and ``--en
 compares the backbone's compute dtypes (float32, bfloat16) in one process; ``--encoder-shared
 false,true`` compares QC-FQL's encoder per network with one shared encoder, ``--encoder-freeze
 false,true`` a trained backbone with a frozen (pretrained) one, and ``--unroll-flow`` QC-FQL's
-looped and unrolled Euler teacher, and ``--scheduling concurrent,serialize`` the trainer's
+looped and unrolled Euler teacher, and ``--scheduling concurrent,lhs`` the trainer's
 CUDA-graph scheduling of an update's kernels (`UPDATE_COMPILER_OPTIONS`) with XLA:GPU's
 default, in one process the same way. XLA reads
 ``XLA_FLAGS`` once per process, so ``--xla-flags`` runs each flag set (``;``-separated) in a
@@ -32,7 +32,7 @@ Usage::
         --iters 20 --capacity 20000
     python experiments/bench_learner.py --agents qc_fql --unroll-flow false,true --iters 500
     python experiments/bench_learner.py --agents qc_fql --modes learner --iters 500 \
-        --scheduling concurrent,serialize --mlp-dtype bfloat16
+        --scheduling concurrent,lhs --mlp-dtype bfloat16
     python experiments/bench_learner.py --agents qc_fql --modes learner --iters 500 --rounds 2 \
         --xla-flags "default;--xla_gpu_enable_command_buffer=" --out flags.json
 """
@@ -101,7 +101,7 @@ def parse_args() -> argparse.Namespace:
         "--scheduling",
         default="concurrent",
         help="comma list: concurrent (the trainer's update programs: UPDATE_COMPILER_OPTIONS), "
-        "serialize (XLA:GPU's default order of a CUDA graph's kernels)",
+        "lhs (XLA:GPU's default: a CUDA graph's kernels in its latency-hiding schedule's order)",
     )
     parser.add_argument("--augment-pad", type=int, default=4, help="pixels: random-crop pad")
     parser.add_argument("--seed", type=int, default=0)
@@ -224,8 +224,8 @@ def make_agent(
     raise ValueError(f"unknown agent {name!r}; valid: qc_fql, sac")
 
 
-SCHEDULING = {"concurrent": UPDATE_COMPILER_OPTIONS, "serialize": {
-    "xla_gpu_command_buffer_scheduling_mode": "SERIALIZE"}}  # fmt: skip
+SCHEDULING = {"concurrent": UPDATE_COMPILER_OPTIONS, "lhs": {
+    "xla_gpu_command_buffer_scheduling_mode": "LHS"}}  # fmt: skip
 
 
 def build_run(mode: str, horizon: int, args: argparse.Namespace, scheduling: str) -> Callable:

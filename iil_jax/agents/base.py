@@ -27,12 +27,13 @@ Params = Any
 Batch = Mapping[str, Any]
 
 # How the programs that run agents' updates are compiled (`jax.jit(..., compiler_options=)`).
-# XLA:GPU records a program's kernels into CUDA graphs and by default runs them one after
-# another; an update is many small kernels with independent branches (the critic ensemble, the
-# actor, the teacher's Euler steps), and scheduled by their data dependencies instead,
-# QC-FQL's state update at batch 256 ran 1.64x as fast in float32 and 1.85x with bf16 MLPs on
-# an H200 (experiments/RESULTS.md). Other backends ignore the option. Only the updates get it:
-# the physics programs' Warp calls were not measured under it.
+# XLA:GPU records a program's kernels into CUDA graphs and by default (``LHS``) chains them in
+# its latency-hiding schedule's order, one after another. An update is many small kernels with
+# independent branches (the critic ensemble, the actor, the teacher's Euler steps); scheduled
+# by their data dependencies instead, QC-FQL's state update at batch 256 ran 1.64x as fast in
+# float32 and 1.85x with bf16 MLPs on an H200 (experiments/RESULTS.md). Other backends ignore
+# the option. Only the updates get it: the physics programs' Warp calls were not measured
+# under it.
 UPDATE_COMPILER_OPTIONS = {"xla_gpu_command_buffer_scheduling_mode": "CONCURRENT"}
 
 
