@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import re
+import subprocess
+import sys
 
 import chex
 import jax
@@ -430,25 +433,41 @@ def test_warp_reports_each_step_whose_solver_stops_at_its_limit_and_prints_nothi
     assert "solver iterations limit" not in capfd.readouterr().out
 
 
-@pytest.mark.slow  # Warp's kernels compile for the CPU (about 40 s on 2 cores, once per machine)
-def test_warp_kernels_built_ahead_are_all_that_a_reset_and_a_step_launch():
-    """`build_warp_kernels` (a run calls it beside XLA's compilation) loads every Warp module
-    the env's batched reset and step use: afterwards they load none, where before the first
-    physics program built them one after another (87 s on a fresh H200 machine)."""
+_FIRST_STEP = """
+import os, sys
+from pathlib import Path
+import jax, jax.numpy as jnp
+from iil_jax.envs import BatchEnv, EnvConfig, WindowInsertionEnv, warp_kernels
+cfg = EnvConfig(impl="warp", num_envs=2)
+if sys.argv[1] == "ahead":
+    assert warp_kernels.start(cfg).wait() == 0
+cache = Path(os.environ["WARP_CACHE_PATH"])
+modules = lambda: {p.name for p in cache.glob("*/wp_*")}  # <warp version>/wp_<module>_<hash>
+before = modules()
+batch = BatchEnv(WindowInsertionEnv(cfg), 2)
+state = jax.block_until_ready(jax.jit(batch.step)(jax.jit(batch.reset)(jax.random.key(0)),
+                                                  jnp.zeros((2, 7))))
+assert bool(jnp.isfinite(state.data.qpos).all())
+print(len(before), len(modules() - before))
+"""
+
+
+@pytest.mark.slow  # Warp's kernels compile for the CPU twice, in fresh caches (about 2 min)
+def test_warp_kernels_built_by_the_child_process_are_all_a_reset_and_a_step_launch(tmp_path):
+    """`envs.warp_kernels` (a run starts it beside XLA's compilation) leaves in Warp's kernel
+    cache every module the env's batched reset and step use: the process that then steps
+    builds none, where without it the first step builds them all."""
     pytest.importorskip("warp")
-    from warp._src.context import user_modules
 
-    from iil_jax.envs import BatchEnv
+    def first_step(mode):
+        cache = tmp_path / mode
+        cache.mkdir()
+        env = {**os.environ, "WARP_CACHE_PATH": str(cache)}
+        done = subprocess.run([sys.executable, "-c", _FIRST_STEP, mode], env=env,
+                              capture_output=True, text=True, timeout=900)  # fmt: skip
+        assert done.returncode == 0, done.stderr[-2000:]
+        return [int(n) for n in done.stdout.split()[-2:]]
 
-    def loaded():
-        return {(name, key) for name, m in user_modules.items() for key in m.execs}
-
-    env = WindowInsertionEnv(EnvConfig(impl="warp", num_envs=2))
-    env.build_warp_kernels()
-    ahead = loaded()
-    assert any("smooth" in name for name, _ in ahead) and len(ahead) > 20
-    batch = BatchEnv(env, 2)
-    state = jax.jit(batch.reset)(jax.random.key(0))
-    state = jax.jit(batch.step)(state, jnp.tile(PUSH, (2, 1)))
-    assert np.isfinite(np.asarray(state.data.qpos)).all()
-    assert loaded() == ahead
+    built_ahead, built_at_step = first_step("ahead")
+    assert built_ahead > 20 and built_at_step == 0
+    assert first_step("at_first_step") == [0, built_ahead]  # the same modules, built by the step

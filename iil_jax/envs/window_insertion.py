@@ -117,11 +117,9 @@ class WindowInsertionEnv:
 
     def build_warp_kernels(self) -> None:
         """impl=warp: one world's `mjx.forward` and `mjx.step` on this env's stepping model, run
-        once so that Warp compiles every kernel module a reset and a step launch now. Warp
-        compiles a module at its first launch, one after another on the host and outside XLA:
-        87 s at a pixel run's first physics call on a fresh H200 machine (experiments/RESULTS.md),
-        which a caller can overlap with XLA compiling its programs (`training.loop.precompile`).
-        Modules in Warp's kernel cache load in milliseconds. No-op for impl=jax."""
+        once so that Warp compiles every kernel module a reset and a step launch now, into its
+        kernel cache (`envs.warp_kernels` runs it in a process of its own while a run compiles
+        its programs). No-op for impl=jax."""
         if self.cfg.impl == "jax":
             return
 

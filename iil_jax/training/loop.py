@@ -30,6 +30,7 @@ import numpy as np
 from iil_jax import checkpoint, sharding
 from iil_jax import config as config_lib
 from iil_jax.agents.base import UPDATE_COMPILER_OPTIONS
+from iil_jax.envs import warp_kernels
 from iil_jax.envs.mjx_data import shared_leaves
 from iil_jax.envs.wrappers import resolve_batch_mode
 from iil_jax.outputs import RunLogger
@@ -266,17 +267,16 @@ def _abstract(avals: Any) -> Any:
 def precompile(
     lowered: Iterable[tuple[str, jax.stages.Lowered]],
     workers: int,
-    warp_kernels: Callable[[], None] | None = None,
+    kernels: Callable[[], None] | None = None,
 ) -> dict[str, float]:
     """Compiles the (name, program) pairs of `lowered` (`Phases.lower`) on up to `workers`
     threads at once, each as soon as it arrives, so the programs still to be traced (Python,
     on this thread) are traced while the first ones compile (XLA, one core each, the GIL
     released). Returns the seconds each program took to compile, ``"trace"``: the seconds
-    spent drawing programs from `lowered`, and ``"wall"``: the whole. `warp_kernels` (the
-    env's `build_warp_kernels`) runs first, on a thread of its own, as ``"warp_kernels"``:
-    Warp compiles its modules one after another outside XLA, so that serial chain overlaps
-    the programs' compilation instead of following it."""
-    threads = max(1, min(workers, os.cpu_count() or 1)) + (warp_kernels is not None)
+    spent drawing programs from `lowered`, and ``"wall"``: the whole. `kernels` (waiting
+    for `envs.warp_kernels`' child process) runs first, on a thread of its own, as
+    ``"warp_kernels"``."""
+    threads = max(1, min(workers, os.cpu_count() or 1)) + (kernels is not None)
 
     def timed(job):
         t0 = time.perf_counter()
@@ -287,8 +287,8 @@ def precompile(
     futures, trace = {}, 0.0
     # the pool starts a thread per job only up to `threads`: more than the programs cost none
     with ThreadPoolExecutor(max_workers=threads) as pool:
-        if warp_kernels is not None:
-            futures["warp_kernels"] = pool.submit(timed, warp_kernels)
+        if kernels is not None:
+            futures["warp_kernels"] = pool.submit(timed, kernels)
         programs = iter(lowered)
         while True:
             t = time.perf_counter()
@@ -451,11 +451,19 @@ class _Session:
         tracing, `time/trace_and_compile_s`: the whole, `time/compile_<program>_s`; under Warp
         also `time/compile_warp_kernels_s`)."""
         workers = max(1, min(self.cfg.train.compile_workers, os.cpu_count() or 1))
-        env = self.ph.protocol.env
-        kernels = None if env.cfg.impl == "jax" else env.build_warp_kernels
+        env_cfg = self.ph.protocol.env.cfg
+
+        def kernels() -> None:  # Warp's, in a process of their own (`envs.warp_kernels`)
+            if status := warp_kernels.start(env_cfg).wait():
+                self.logger.console(
+                    f"warning: building Warp's kernels ahead failed (exit status {status}); "
+                    "each builds at its first launch instead"
+                )
+
+        kernels = None if env_cfg.impl == "jax" else kernels
         self.logger.console(
             f"compiling the run's programs as they are traced, on {workers} threads"
-            + ("" if kernels is None else ", and Warp's kernels on one more")
+            + ("" if kernels is None else ", and Warp's kernels in a process of their own")
         )
         lowered = self.ph.lower(seed_keys(self.seeds), recorded_demos(self.cfg), state)
         seconds = precompile(lowered, workers, kernels)
