@@ -1,8 +1,8 @@
 # Ours (full) from pixels: QC-FQL (h = 10) with installer control sharing, the policy seeing the
 # wrist and side cameras (128x128 RGB) plus the 18-D proprio through the ResNet-10 encoder, with
 # random-crop augmentation (agent.augment_pad). One encoder, shared by teacher, student and
-# critic, computes in bfloat16. GPU scale: one H200 reached 99.2% held out (128 episodes) at
-# 10.2 min of launch, compilation included (pixels, 20 demos, seed 0; experiments/RESULTS.md).
+# critic. GPU scale: one H200 reached 95.3% held out (128 episodes) at 10.3 min of launch and
+# 100% at 12.3 min, compilation included (pixels, 20 demos, seed 0; experiments/RESULTS.md).
 #
 # Memory. One pixel observation is ~96 KiB (98,376 bytes: two 128x128x3 uint8 images + 18 float32),
 # stored once per step (next frames are not duplicated; README, Pixel observations):
@@ -33,4 +33,7 @@ agent:
   augment_pad: 4                # DrQ / HIL-SERL: 4 px edge padding, per-sample random crop
   encoder:
     shared: true                # one forward per observation instead of five: 2.58x per update
-    dtype: bfloat16             # the backbone's compute; parameters stay float32: 1.38x more
+    # float32: bfloat16 (`dtype: bfloat16`) made a run's updates 1.40x faster, but that run
+    # learned in more env steps (17.2% against 53.9% held out at 81,920) and passed 90% no
+    # sooner (one seed each, H200; experiments/RESULTS.md)
+    dtype: float32

@@ -196,3 +196,25 @@ def test_the_committed_fast_pixel_run_reads_as_results_md_reports_it(tmp_path):
     rows = [json.loads(line) for line in Path(metrics).read_text().splitlines()]
     share = [r["installer/intervention_rate"] for r in rows if "installer/intervention_rate" in r]
     assert max(share) > 0.15 and share[-1] < 0.005
+
+
+def test_the_committed_float32_twin_reads_as_results_md_reports_it(tmp_path):
+    """The float32 twin of the headline pixel run (H200, 2026-12-24): 53.9% against bf16's
+    17.2% at 81,920 env steps, 90% first passed at 95.3% (10.3 min, 158,720 steps), and updates
+    1.40x slower than bf16's in a steady epoch."""
+    from tests._experiments import load
+
+    runs = {
+        "bf16": "experiments/results/train_qc_fql_pixels_fast_warp_h200_metrics.jsonl",
+        "f32": "experiments/results/train_qc_fql_pixels_f32_warp_h200_metrics.jsonl",
+    }
+    out = load("plot_runs").main(
+        [f"{k}={v}" for k, v in runs.items()] + ["--out", f"{tmp_path}/c.png"]
+    )
+    at = {k: {e["env_steps"]: e["success"] for e in run["evaluations"]} for k, run in out.items()}
+    assert round(at["bf16"][81_920], 3) == 0.172 and round(at["f32"][81_920], 3) == 0.539
+    reached = out["f32"]["reached"]
+    assert round(reached["success"], 3) == 0.953 and round(reached["minutes"], 1) == 10.3
+    assert reached["env_steps"] == 158_720 and reached["episodes"] == 128
+    ratio = out["f32"]["time"]["steady_update_s"] / out["bf16"]["time"]["steady_update_s"]
+    assert round(ratio, 2) == 1.40
