@@ -3,11 +3,12 @@ while the training process traces and compiles its XLA programs.
 
 Warp builds a module at its first launch: code generation in Python, then a C++ or CUDA
 compiler, one module after another (87 s at a pixel run's first physics call on a fresh H200
-machine). Built on a thread beside XLA's compilation instead, the code generation held the
-GIL that tracing and the compiles also need, and the run's compile row grew from 150 s to 293 s
-(experiments/RESULTS.md). A child process shares no GIL. It builds the modules with the
-env's own `build_warp_kernels` into the same kernel cache (``WARP_CACHE_PATH``, else Warp's
-default), and the training process then loads them from there at its first launch.
+machine). Built on a thread beside XLA's compilation instead, they made a pixel run's compile
+row grow from 150 s to 293 s (experiments/RESULTS.md), every program compiling slower; the
+code generation holds the GIL that tracing and the compiles also take, the suspected cause.
+A child process shares no GIL. It builds the modules with the env's own `build_warp_kernels`
+into the same kernel cache (``WARP_CACHE_PATH``, else Warp's default), and the training
+process then loads them from there at its first launch.
 
     python -m iil_jax.envs.warp_kernels '{"impl": "warp", "num_envs": 256, ...}'  # EnvConfig
 """
