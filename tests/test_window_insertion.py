@@ -440,7 +440,7 @@ import jax, jax.numpy as jnp
 from iil_jax.envs import BatchEnv, EnvConfig, WindowInsertionEnv, warp_kernels
 cfg = EnvConfig(impl="warp", num_envs=2)
 if sys.argv[1] == "ahead":
-    assert warp_kernels.start(cfg).wait() == 0
+    assert warp_kernels.build(cfg) == ""
 cache = Path(os.environ["WARP_CACHE_PATH"])
 modules = lambda: {p.name for p in cache.glob("*/wp_*")}  # <warp version>/wp_<module>_<hash>
 before = modules()
@@ -450,6 +450,17 @@ state = jax.block_until_ready(jax.jit(batch.step)(jax.jit(batch.reset)(jax.rando
 assert bool(jnp.isfinite(state.data.qpos).all())
 print(len(before), len(modules() - before))
 """
+
+
+def test_a_failed_or_hung_warp_kernel_build_is_reported_not_raised(monkeypatch):
+    """`warp_kernels.build` says what went wrong (a run then logs it and lets each module
+    build at its first launch) instead of raising or waiting forever."""
+    from iil_jax.envs import warp_kernels
+
+    cfg = EnvConfig(impl="warp", num_envs=2)
+    assert warp_kernels.build(cfg, timeout_s=0.01) == "no exit after 0 s"
+    monkeypatch.setenv("JAX_PLATFORMS", "no_such_platform")  # the child fails at its first step
+    assert warp_kernels.build(cfg).startswith("exit status ")
 
 
 @pytest.mark.slow  # Warp's kernels compile for the CPU twice, in fresh caches (about 2 min)

@@ -24,14 +24,27 @@ from iil_jax import config as config_lib
 from iil_jax.envs.config import EnvConfig
 
 
-def start(cfg: EnvConfig) -> subprocess.Popen:
-    """Starts the child that builds the Warp modules of `cfg`'s env; its output (Warp's lines
-    on each module) goes where this process's goes."""
+def build(cfg: EnvConfig, timeout_s: float = 1800.0) -> str:
+    """Builds the Warp modules of `cfg`'s env in a child process and waits for it; returns ""
+    or what went wrong (the modules then build at their first launch: nothing is lost). The
+    child's output (Warp's line on each module) goes where this process's goes."""
+    import jax
+
     # the training process has already taken its share of the accelerator's memory: the child
-    # allocates what one world's step needs, no more
+    # allocates what one world's step needs, no more; and it keeps its one XLA program in the
+    # run's compilation cache, so that a re-run's child starts in seconds
     env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+    if cache := jax.config.jax_compilation_cache_dir:
+        env["JAX_COMPILATION_CACHE_DIR"] = cache
     cmd = [sys.executable, "-m", __name__, json.dumps(config_lib.to_dict(cfg))]
-    return subprocess.Popen(cmd, env=env)
+    child = subprocess.Popen(cmd, env=env)
+    try:
+        status = child.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        child.kill()
+        child.wait()
+        return f"no exit after {timeout_s:.0f} s"
+    return f"exit status {status}" if status else ""
 
 
 def main(argv: list[str] | None = None) -> None:

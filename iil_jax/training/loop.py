@@ -264,6 +264,11 @@ def _abstract(avals: Any) -> Any:
     )
 
 
+def compile_threads(workers: int) -> int:
+    """Threads `precompile` compiles on: more than the cores would only share them."""
+    return max(1, min(workers, os.cpu_count() or 1))
+
+
 def precompile(
     lowered: Iterable[tuple[str, jax.stages.Lowered]],
     workers: int,
@@ -276,7 +281,7 @@ def precompile(
     spent drawing programs from `lowered`, and ``"wall"``: the whole. `kernels` (waiting
     for `envs.warp_kernels`' child process) runs first, on a thread of its own, as
     ``"warp_kernels"``."""
-    threads = max(1, min(workers, os.cpu_count() or 1)) + (kernels is not None)
+    threads = compile_threads(workers) + (kernels is not None)
 
     def timed(job):
         t0 = time.perf_counter()
@@ -450,14 +455,14 @@ class _Session:
         is traced, before any is called; logged at stage "compile" (`time/lower_s`: the
         tracing, `time/trace_and_compile_s`: the whole, `time/compile_<program>_s`; under Warp
         also `time/compile_warp_kernels_s`)."""
-        workers = max(1, min(self.cfg.train.compile_workers, os.cpu_count() or 1))
+        workers = compile_threads(self.cfg.train.compile_workers)
         env_cfg = self.ph.protocol.env.cfg
 
         def kernels() -> None:  # Warp's, in a process of their own (`envs.warp_kernels`)
-            if status := warp_kernels.start(env_cfg).wait():
+            if failed := warp_kernels.build(env_cfg):
                 self.logger.console(
-                    f"warning: building Warp's kernels ahead failed (exit status {status}); "
-                    "each builds at its first launch instead"
+                    f"warning: building Warp's kernels ahead failed ({failed}); each builds "
+                    "at its first launch instead"
                 )
 
         kernels = None if env_cfg.impl == "jax" else kernels
