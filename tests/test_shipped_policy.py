@@ -1,6 +1,9 @@
 """The policy shipped in experiments/policies/ still seats windows: a guard that a physics or
 observation change does not silently break trained policies. When an intended change breaks it,
-ship a retrained policy with the change (the policy's README.md says how it was made)."""
+ship a retrained policy with the change (the policy's README.md says how it was made).
+
+Marked ``slow``: on 2 CPU cores its compilation and full-horizon rollout take 2.5-3 minutes,
+an eighth of the default suite's budget, and as long for 8 episodes as for 16."""
 
 from __future__ import annotations
 
@@ -14,6 +17,7 @@ from iil_jax import evaluate
 SHIPPED = Path(__file__).resolve().parents[1] / "experiments" / "policies" / "qc_fql_state"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the guard of a machine without GPU")
 def test_the_shipped_policy_seats_12_of_16_held_out_starts_on_cpu():
     # 16 held-out starts (the evaluation key of its config), the agent alone, impl=jax on CPU
