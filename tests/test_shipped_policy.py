@@ -2,8 +2,8 @@
 observation change does not silently break trained policies. When an intended change breaks it,
 ship a retrained policy with the change (the policy's README.md says how it was made).
 
-Marked ``slow``: on 2 CPU cores its compilation and full-horizon rollout take 2.5-3 minutes,
-an eighth of the default suite's budget, and as long for 8 episodes as for 16."""
+Marked ``slow``: on 2 CPU cores its compilation and full-horizon rollout took 168 s inside the
+default suite and 247 s alone (8 episodes: 139 s alone), too much of that suite's 20 minutes."""
 
 from __future__ import annotations
 
