@@ -461,6 +461,9 @@ def test_a_failed_or_hung_warp_kernel_build_is_reported_not_raised(monkeypatch):
     assert warp_kernels.build(cfg, timeout_s=0.01) == "no exit after 0 s"
     monkeypatch.setenv("JAX_PLATFORMS", "no_such_platform")  # the child fails at its first step
     assert warp_kernels.build(cfg).startswith("exit status ")
+    for bad in (["not json"], ["[]"], ['{"impl": "warp", "no_such_key": 1}'], []):
+        with pytest.raises(SystemExit, match=r"usage: python -m iil_jax\.envs\.warp_kernels"):
+            warp_kernels.main(bad)
 
 
 @pytest.mark.slow  # Warp's kernels compile for the CPU twice, in fresh caches (about 2 min)

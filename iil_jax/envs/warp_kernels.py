@@ -20,6 +20,8 @@ import os
 import subprocess
 import sys
 
+import jax
+
 from iil_jax import config as config_lib
 from iil_jax.envs.config import EnvConfig
 
@@ -28,8 +30,6 @@ def build(cfg: EnvConfig, timeout_s: float = 1800.0) -> str:
     """Builds the Warp modules of `cfg`'s env in a child process and waits for it; returns ""
     or what went wrong (the modules then build at their first launch: nothing is lost). The
     child's output (Warp's line on each module) goes where this process's goes."""
-    import jax
-
     # the training process has already taken its share of the accelerator's memory: the child
     # allocates what one world's step needs, no more; and it keeps its one XLA program in the
     # run's compilation cache, so that a re-run's child starts in seconds
@@ -50,8 +50,14 @@ def build(cfg: EnvConfig, timeout_s: float = 1800.0) -> str:
 def main(argv: list[str] | None = None) -> None:
     from iil_jax.envs.window_insertion import WindowInsertionEnv
 
-    (values,) = sys.argv[1:] if argv is None else argv
-    WindowInsertionEnv(config_lib.from_dict(EnvConfig, json.loads(values))).build_warp_kernels()
+    args = sys.argv[1:] if argv is None else argv
+    try:
+        (values,) = args
+        cfg = config_lib.from_dict(EnvConfig, json.loads(values))
+    except (ValueError, TypeError, AttributeError) as err:  # JSON, ConfigError, not an object
+        usage = "usage: python -m iil_jax.envs.warp_kernels '<EnvConfig as JSON>'"
+        raise SystemExit(f"{usage} ({err})") from None
+    WindowInsertionEnv(cfg).build_warp_kernels()
 
 
 if __name__ == "__main__":
