@@ -1,8 +1,10 @@
 # Ours (full) from pixels: QC-FQL (h = 10) with installer control sharing, the policy seeing the
 # wrist and side cameras (128x128 RGB) plus the 18-D proprio through the ResNet-10 encoder, with
 # random-crop augmentation (agent.augment_pad). One encoder, shared by teacher, student and
-# critic. GPU scale: one H200 reached 95.3% held out (128 episodes) at 10.3 min of launch and
-# 100% at 12.3 min, compilation included (pixels, 20 demos, seed 0; experiments/RESULTS.md).
+# critic. GPU scale, compilation included (pixels, 20 demos, seed 0; experiments/RESULTS.md): one
+# H100 reached 92.2% held out (128 episodes) 9.2 min after launch (an 8-min limit; the same
+# policy on the same starts had given 87.5% just before); one H200 reached 95.3% at 10.3 min
+# and 100% at 12.3 min.
 #
 # Memory. One pixel observation is ~96 KiB (98,376 bytes: two 128x128x3 uint8 images + 18 float32),
 # stored once per step (next frames are not duplicated; README, Pixel observations):

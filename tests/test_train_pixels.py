@@ -63,19 +63,20 @@ def test_pixel_config_loads_and_its_buffer_fits_an_h100():
     assert 2 * size < 42e9, size
 
 
-def test_the_pixel_config_is_the_one_its_headline_run_measured():
-    """RESULTS.md's pixel figure for the config (95.3% at 10.3 min, 100% at 12.3 min, H200) ran
-    `configs/qc_fql_pixels.yaml` with `env.impl=warp` and a time limit: every key the run
-    recorded must still resolve to its value, or the figure no longer describes the config
-    (keys added since are not in the record)."""
+@pytest.mark.parametrize("card, minutes", [("h100", 8), ("h200", 14)])
+def test_the_pixel_config_is_the_one_its_headline_runs_measured(card, minutes):
+    """RESULTS.md's pixel figures for the config (H100: 92.2% at 9.2 min; H200: 95.3% at
+    10.3 min) ran `configs/qc_fql_pixels.yaml` with `env.impl=warp` and a time limit: every key
+    each run recorded must still resolve to its value, or the figure no longer describes the
+    config (keys added since are not in the record)."""
     import dataclasses
 
     import yaml
 
-    run = Path("experiments/results/train_qc_fql_pixels_f32_warp_h200_config.yaml")
+    run = Path(f"experiments/results/train_qc_fql_pixels_f32_warp_{card}_config.yaml")
     recorded = yaml.safe_load(run.read_text())
     cfg = config_lib.load_config(
-        "configs/qc_fql_pixels.yaml", ["env.impl=warp", "train.time_limit_min=14"]
+        "configs/qc_fql_pixels.yaml", ["env.impl=warp", f"train.time_limit_min={minutes}"]
     )
 
     def differing(saved, now, at=""):
