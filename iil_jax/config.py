@@ -204,6 +204,10 @@ class TrainConfig:
     eval_every: int = 10  # epochs between evaluations (0: only at the end)
     eval_episodes: int = 32  # held-out episodes per evaluation
     eval_seed: int = 1_000_003  # evaluation key, distinct from every training key
+    # The final evaluation: this many rounds of eval_episodes, pooled. Round 0 replays the
+    # starts of every evaluation during training (the curve's), round r draws fresh ones from
+    # eval_seed folded with r. One compiled program serves every round.
+    final_eval_rounds: int = 1
     checkpoint_every: int = 10  # epochs between checkpoints (0: only after BC and at the end)
     checkpoint_buffer: bool = True  # keep the online buffer in checkpoints: an exact resume
     time_limit_min: float = 0.0  # stop Stage III (checkpoint, final eval) after this many minutes
@@ -222,7 +226,13 @@ class TrainConfig:
             raise ValueError(f"demo_aim={self.demo_aim!r}; allowed: human, perfect")
         if self.warmup_updates not in ("none", "critic"):
             raise ValueError(f"warmup_updates={self.warmup_updates!r}; allowed: none, critic")
-        positive = ("num_demos", "steps_per_epoch", "buffer_capacity", "eval_episodes")
+        positive = (
+            "num_demos",
+            "steps_per_epoch",
+            "buffer_capacity",
+            "eval_episodes",
+            "final_eval_rounds",
+        )
         for key in positive:
             if getattr(self, key) < 1:
                 raise ValueError(f"{key} must be >= 1, got {getattr(self, key)!r}")

@@ -7,7 +7,8 @@ a policy directory itself (`checkpoint.save_policy`); which one is told by the f
 The agent is restored (Orbax) against the config saved with it and acts alone, with no installer,
 one episode per world and no auto-reset, exactly as the trainer's held-out evaluation does (same
 key, same starts, same episode loop): with `--episodes` equal to the run's
-`train.eval_episodes` these are the episodes of its final evaluation. A policy trained under
+`train.eval_episodes` these are the episodes of its evaluations, the first round of its final
+one (`train.final_eval_rounds`). A policy trained under
 `env.impl=warp` is evaluated under `impl=jax` on a machine without a GPU, which it says (the
 backends agree, experiments/RESULTS.md). On top of that this loop counts, at every step of every
 episode:

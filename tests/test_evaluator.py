@@ -60,3 +60,18 @@ def test_each_failure_mode_is_recognised():
         abs(row["eval/final_depth_mm"] - 1000 * np.mean(out["metrics"]["env/insertion_depth"]))
         < 1e-9
     )
+
+
+def test_pooled_evaluations_count_every_episode_once():
+    """`train.final_eval_rounds`: rounds of the held-out evaluation joined into one row."""
+    a = _out(depth=[0.06, 0.03], force=[0.0, 80.0], success=[1, 0])
+    b = _out(depth=[0.06, 0.06, -0.02], force=[0.0, 0.0, 0.0], success=[1, 1, 0])
+    pooled = ev.pooled([a, b])
+    assert pooled["success"].tolist() == [1, 0, 1, 1, 0]
+    assert pooled["metrics"]["env/insertion_depth"].shape == (5,)
+    row = ev.eval_row(pooled, FULL, control_dt=0.1)
+    assert row["eval/episodes"] == 5 and row["eval/success_rate"] == 3 / 5
+    assert row["eval/failure/mid_depth_jam"] == 1 and row["eval/failure/timeout"] == 1
+    assert (row["eval/success_ci_low"], row["eval/success_ci_high"]) == ev.wilson_interval(3, 5)
+    # one round is the evaluation itself
+    assert ev.eval_row(ev.pooled([a]), FULL, 0.1) == ev.eval_row(a, FULL, 0.1)

@@ -48,6 +48,7 @@ TINY = [
         ("installer.stall_window=-1", "installer.stall_window"),
         ("agent.horizon=0", "agent.horizon"),
         ("train.warmup_steps=-5", "train.warmup_steps"),
+        ("train.final_eval_rounds=0", "train.final_eval_rounds"),
         ("nonsense=1", "nonsense"),
         ("train=5", "train"),
         ("agent=foo", "agent"),
@@ -383,6 +384,7 @@ def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method
         sizes += [o for o in TINY if o.startswith("agent.")]
     tensorboard = importlib.util.find_spec("tensorboardX") is not None  # the tb extra
     sizes.append(f"train.tensorboard={str(tensorboard).lower()}")
+    sizes.append("train.final_eval_rounds=2")
     run_dir = run_main(f"configs/{method}.yaml", sizes, tmp_path)
     assert checkpoint.read_meta(run_dir)["config"]["train"]["method"] == method
     assert any((run_dir / "tb" / "seed0").glob("events.out.tfevents.*")) == tensorboard
@@ -396,6 +398,11 @@ def test_tiny_end_to_end_run_of_each_method_writes_every_output(tmp_path, method
     assert_rows_finite(rows)
     final = json.loads((run_dir / "final_eval.json").read_text())
     assert 0.0 <= final["eval/success_rate"] <= 1.0
+    # two rounds of the 2 held-out episodes, pooled; the rows during training hold one round
+    assert final["eval/episodes"] == 4
+    assert all(
+        r["eval/episodes"] == 2 for r in rows if "eval/episodes" in r and r["stage"] != "final"
+    )
     # the run names its card and software, so a figure read from its files can too
     assert final["machine"]["device"] == f"cpu {jax.devices()[0].device_kind}"
     assert final["machine"]["jax"] == jax.__version__

@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -82,6 +83,11 @@ def failure_modes(out: dict[str, Any], full_depth: float) -> np.ndarray:
     mode[np.asarray(info["diverged"], bool)] = "diverged"
     mode[np.asarray(out["success"], bool)] = "success"
     return mode.astype(str)
+
+
+def pooled(outs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Several evaluations' outputs as one: every leaf ``[n_i]`` joined over the episodes."""
+    return jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *outs)
 
 
 def eval_row(out: dict[str, Any], full_depth: float, control_dt: float) -> dict[str, Any]:

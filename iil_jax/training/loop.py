@@ -405,13 +405,16 @@ class _Session:
     def steps_of(self, state: TrainState) -> list[int]:
         return [int(x) for x in self.per_seed(sharding.fetch(state.agent.step))]
 
-    def evaluate(self, state: TrainState, env_steps: int, tag: str) -> list[dict]:
-        """Held-out evaluation of every seed, logged under `tag`; returns the rows."""
+    def evaluate(self, state: TrainState, env_steps: int, tag: str, rounds: int = 1) -> list[dict]:
+        """Held-out evaluation of every seed, logged under `tag`; returns the rows. With `rounds`
+        > 1 the evaluation runs again on fresh starts (`train.final_eval_rounds`), pooled."""
         t0 = time.perf_counter()
         key = jax.random.key(self.cfg.train.eval_seed)
-        out = sharding.fetch(self.ph.evaluate(state.agent, key))
+        keys = [key, *(jax.random.fold_in(key, r) for r in range(1, rounds))]
+        outs = [self.per_seed(sharding.fetch(self.ph.evaluate(state.agent, k))) for k in keys]
         rows = []
-        for seed, part in zip(self.seeds, self.per_seed(out), strict=True):
+        for seed, parts in zip(self.seeds, zip(*outs, strict=True), strict=True):
+            part = evaluator.pooled(parts)
             row = evaluator.eval_row(part, self.ph.protocol.full_depth, self.cfg.env.control_dt)
             row["time/eval_s"] = time.perf_counter() - t0
             self.logger.log(env_steps, row, stage=tag, seed=seed)
@@ -605,4 +608,4 @@ def run(
         if out_of_time:
             logger.console(f"time limit of {tc.time_limit_min} min reached after epoch {epoch}")
             break
-    return run.evaluate(state, env_steps, "final")
+    return run.evaluate(state, env_steps, "final", tc.final_eval_rounds)
